@@ -1,0 +1,1 @@
+"""Robot client: drives a simulated robot along the CCD's waypoint plans."""

@@ -1,0 +1,1 @@
+"""Sensor nodes: simulated ultrasonic rangefinders that publish readings over Zenoh."""
