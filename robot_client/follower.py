@@ -1,0 +1,307 @@
+"""The robot side of the path protocol: turn the CCD's waypoint plans into velocity commands.
+
+Pure logic, sans-IO: the client pushes plan messages in (:meth:`PlanFollower.on_plan`) and pulls
+a target velocity out for each control step (:meth:`PlanFollower.command`); time only enters
+through the ``stamp_now`` / ``now`` arguments (seconds of one clock, the client's).
+
+Theory of operation
+-------------------
+*Which plan.* Plans carry an increasing ``plan_id``. A higher id replaces the current plan; a
+lower id is late and ignored. The same id again is the CCD's periodic re-send: it changes
+nothing but counts as a sign of life. A plan stays *valid* until ``stale_plan_s`` after the last
+message of the current plan; past that the robot brakes (``stopped_stale``) until the next
+message of the current plan or a newer plan. An empty waypoint list (the CCD sends it with
+reason ``"no_path"``) means stop (``stopped_no_path``).
+
+*Where to go.* The follower heads straight for the next waypoint. It advances to the following
+one when within ``waypoint_tolerance_m`` of it, or when the robot has passed it (its projection
+on the segment leading to the waypoint lies beyond the waypoint). Within the tolerance of the
+final waypoint the goal is reached (``arrived``) and the command is zero. When a new plan
+arrives, the first command afterwards re-synchronises: the next waypoint is the end of the plan
+segment closest to the robot (or that segment's start when the closest point is the start),
+so the leading waypoints the robot has already passed are skipped, with no jump back.
+
+*How fast.* For every waypoint ``k`` still ahead, the path distance ``D_k`` from the robot and
+a speed cap ``c_k`` at that waypoint bound the speed by
+``max(c_k, stopping_speed(D_k, a, tau, c_k))`` (:mod:`robot_client.kinematics`): the robot can
+always slow to every cap in time, even when a command acts only one control period ``tau``
+later (``tau`` is the interval between the last two ``command`` calls), and a speed already at
+or below ``c_k`` needs no braking for waypoint ``k``. For a corner ``D_k`` is shortened by the
+tolerance, since the turn starts that far before it. The final waypoint has cap 0. A corner
+turning by ``phi`` has the cap ``sqrt(a * tol / 2) / sin(phi / 2)``: turning the velocity ``v``
+by ``phi`` at acceleration ``a`` lags the ideal sharp turn by ``2 v**2 sin(phi/2)**2 / a``
+metres, so this keeps the corner cut within the waypoint tolerance ``tol``. Straight-through
+waypoints are not capped.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from enum import StrEnum
+from typing import Sequence
+
+import numpy as np
+
+from ccd_server.config import RobotConfig
+from ccd_server.errors import MessageError
+
+from .kinematics import Odometer, RobotState, stopping_speed
+
+#: ``reason`` of the CCD's plan message when it found no path.
+NO_PATH_REASON = "no_path"
+
+
+class FollowerStatus(StrEnum):
+    """What the follower is doing (compares equal to the plain strings)."""
+
+    IDLE = "idle"                        # no plan received yet
+    FOLLOWING = "following"              # driving along a valid plan
+    STOPPED_NO_PATH = "stopped_no_path"  # the CCD said there is no path
+    STOPPED_STALE = "stopped_stale"      # no plan message for longer than stale_plan_s
+    ARRIVED = "arrived"                  # within tolerance of the plan's final waypoint
+
+
+def _clean_waypoints(waypoints) -> np.ndarray:
+    """Waypoints as a float64 array of shape (n, 2), consecutive duplicates removed."""
+    try:
+        pts = np.asarray(waypoints, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise MessageError("plan waypoints are not numbers") from None
+    if pts.size == 0:
+        return np.zeros((0, 2))
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise MessageError(f"plan waypoints must be [[x, y], ...], got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise MessageError("plan waypoints must be finite")
+    keep = np.ones(len(pts), dtype=bool)
+    keep[1:] = np.any(pts[1:] != pts[:-1], axis=1)
+    return pts[keep]
+
+
+def corner_speed_caps(points: np.ndarray, config: RobotConfig) -> np.ndarray:
+    """Speed allowed when passing each waypoint of a path.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 2), float64
+        Waypoints, metres, no two consecutive ones equal.
+    config : RobotConfig
+        Uses ``max_speed_mps``, ``max_accel_mps2`` and ``waypoint_tolerance_m``.
+
+    Returns
+    -------
+    ndarray, shape (n,), float64
+        m/s. The first waypoint gets ``max_speed_mps`` (the approach direction is unknown), the
+        last 0 (stop there), the others ``sqrt(a * tol / 2) / sin(phi / 2)`` for a turn by
+        ``phi``, clipped to ``max_speed_mps``.
+    """
+    n = len(points)
+    caps = np.full(n, config.max_speed_mps)
+    if n == 0:
+        return caps
+    if n > 2:
+        seg = np.diff(points, axis=0)
+        u = seg / np.linalg.norm(seg, axis=1)[:, None]
+        cos_phi = np.clip(np.sum(u[:-1] * u[1:], axis=1), -1.0, 1.0)
+        sin_half = np.sqrt(0.5 * (1.0 - cos_phi))
+        budget = math.sqrt(config.max_accel_mps2 * config.waypoint_tolerance_m / 2.0)
+        with np.errstate(divide="ignore"):
+            caps[1:-1] = np.minimum(config.max_speed_mps, budget / sin_half)
+    caps[-1] = 0.0
+    return caps
+
+
+def resume_index(points: np.ndarray, position: Sequence[float]) -> int:
+    """Index of the waypoint to head for when joining a path at ``position``.
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 2), float64
+        Waypoints, metres, ``n >= 1``.
+    position : sequence of 2 floats
+        Robot position, metres.
+
+    Returns
+    -------
+    int
+        The end of the segment closest to ``position`` (the earliest one on ties), or its start
+        when the closest point is the start itself; 0 for a single waypoint.
+    """
+    if len(points) < 2:
+        return 0
+    p = np.asarray(position, dtype=np.float64)
+    a, b = points[:-1], points[1:]
+    ab = b - a
+    t = np.clip(np.sum((p - a) * ab, axis=1) / np.sum(ab * ab, axis=1), 0.0, 1.0)
+    closest = a + t[:, None] * ab
+    k = int(np.argmin(np.sum((closest - p) ** 2, axis=1)))
+    return k + 1 if t[k] > 0.0 else k
+
+
+class PlanFollower:
+    """Follows the CCD's plans; see the module docstring for the rules.
+
+    Parameters
+    ----------
+    config : RobotConfig
+        Uses ``max_speed_mps``, ``max_accel_mps2``, ``waypoint_tolerance_m``, ``stale_plan_s``.
+    """
+
+    def __init__(self, config: RobotConfig) -> None:
+        self._cfg = config
+        self._plan_id: int | None = None
+        self._points = np.zeros((0, 2))
+        self._caps = np.zeros(0)
+        self._arc = np.zeros(0)          # path length from waypoint 0 to each waypoint, metres
+        self._reason: str | None = None
+        self._last_msg_s = -math.inf     # receive time of the last message of the current plan
+        self._next = 0
+        self._needs_sync = False
+        self._arrived = False
+        self._last_command_s: float | None = None
+        self._status = FollowerStatus.IDLE
+        self.odometer = Odometer()
+
+    # ---- input ---------------------------------------------------------------------------------
+    def on_plan(self, plan_id: int, waypoints, reason: str, stamp_now: float) -> bool:
+        """Take a plan message received at ``stamp_now`` (seconds).
+
+        Parameters
+        ----------
+        plan_id : int
+            The CCD's plan counter.
+        waypoints : array-like, shape (n, 2)
+            ``[[x, y], ...]``, metres; empty means stop.
+        reason : str
+            Why the CCD sent it (``"no_path"`` comes with no waypoints).
+        stamp_now : float
+            Receive time, seconds, the clock of :meth:`command`.
+
+        Returns
+        -------
+        bool
+            True when the plan replaced the current one; False for an older or the same id
+            (the same id still refreshes the plan's validity).
+
+        Raises
+        ------
+        MessageError
+            The waypoints are not a finite ``(n, 2)`` array (checked only for new plans).
+        """
+        plan_id = operator.index(plan_id)
+        if self._plan_id is not None and plan_id <= self._plan_id:
+            if plan_id == self._plan_id:
+                self._last_msg_s = max(self._last_msg_s, float(stamp_now))
+            return False
+        points = _clean_waypoints(waypoints)
+        self._plan_id = plan_id
+        self._reason = reason
+        self._points = points
+        self._caps = corner_speed_caps(points, self._cfg)
+        seg = np.linalg.norm(np.diff(points, axis=0), axis=1) if len(points) else np.zeros(0)
+        self._arc = np.concatenate(([0.0], np.cumsum(seg))) if len(points) else np.zeros(0)
+        self._last_msg_s = float(stamp_now)
+        self._next = 0
+        self._needs_sync = len(points) > 0
+        self._arrived = False
+        self._status = (FollowerStatus.STOPPED_NO_PATH if len(points) == 0
+                        else FollowerStatus.FOLLOWING)
+        return True
+
+    # ---- output --------------------------------------------------------------------------------
+    def command(self, state: RobotState, now: float) -> tuple[float, float]:
+        """Target velocity ``(vx, vy)``, m/s, for the robot in ``state`` at time ``now`` (s).
+
+        Also updates :attr:`status` and the odometer. ``(0.0, 0.0)`` means brake to a stop.
+        """
+        self.odometer.update(state)
+        now = float(now)
+        tau = 0.0 if self._last_command_s is None else now - self._last_command_s
+        tau = min(max(tau, 0.0), self._cfg.stale_plan_s)
+        self._last_command_s = now
+        if self._plan_id is None:
+            self._status = FollowerStatus.IDLE
+            return (0.0, 0.0)
+        if len(self._points) == 0:
+            self._status = FollowerStatus.STOPPED_NO_PATH
+            return (0.0, 0.0)
+        if self._arrived:
+            self._status = FollowerStatus.ARRIVED
+            return (0.0, 0.0)
+        if now - self._last_msg_s > self._cfg.stale_plan_s:
+            self._status = FollowerStatus.STOPPED_STALE
+            return (0.0, 0.0)
+        pos = np.array([state.x, state.y])
+        if self._needs_sync:
+            self._next = resume_index(self._points, pos)
+            self._needs_sync = False
+        self._advance(pos)
+        to_next = self._points[self._next] - pos
+        dist = math.hypot(to_next[0], to_next[1])
+        last = len(self._points) - 1
+        if self._next == last and dist <= self._cfg.waypoint_tolerance_m:
+            self._arrived = True
+            self._status = FollowerStatus.ARRIVED
+            return (0.0, 0.0)
+        self._status = FollowerStatus.FOLLOWING
+        if dist == 0.0:
+            return (0.0, 0.0)
+        ahead = dist + self._arc[self._next:] - self._arc[self._next]
+        ahead[:-1] -= self._cfg.waypoint_tolerance_m  # a turn starts within tolerance of its corner
+        caps = self._caps[self._next:]
+        # at or below a cap that cap needs no braking, hence the max
+        limits = np.maximum(caps, stopping_speed(ahead, self._cfg.max_accel_mps2, tau, caps))
+        speed = min(self._cfg.max_speed_mps, float(np.min(limits)))
+        return (float(to_next[0] / dist * speed), float(to_next[1] / dist * speed))
+
+    def _advance(self, pos: np.ndarray) -> None:
+        """Move ``_next`` past waypoints that are reached or already passed (never the last)."""
+        tol2 = self._cfg.waypoint_tolerance_m ** 2
+        last = len(self._points) - 1
+        while self._next < last:
+            target = self._points[self._next]
+            if np.sum((target - pos) ** 2) <= tol2:
+                self._next += 1
+                continue
+            if self._next > 0:
+                seg = target - self._points[self._next - 1]
+                if np.dot(pos - self._points[self._next - 1], seg) >= np.dot(seg, seg):
+                    self._next += 1
+                    continue
+            break
+
+    # ---- read-only views -----------------------------------------------------------------------
+    @property
+    def status(self) -> FollowerStatus:
+        """As of the last :meth:`on_plan` or :meth:`command` call."""
+        return self._status
+
+    @property
+    def plan_id(self) -> int | None:
+        """Id of the current plan, None before the first one."""
+        return self._plan_id
+
+    @property
+    def reason(self) -> str | None:
+        """``reason`` of the current plan's first message."""
+        return self._reason
+
+    @property
+    def waypoints(self) -> np.ndarray:
+        """The current plan's waypoints, shape (n, 2), float64, metres (a copy)."""
+        return self._points.copy()
+
+    @property
+    def next_index(self) -> int:
+        """Index into :attr:`waypoints` of the waypoint being headed for."""
+        return self._next
+
+    @property
+    def distance_travelled(self) -> float:
+        """Path length driven over all :meth:`command` calls, metres."""
+        return self.odometer.distance_m
+
+
+__all__ = ["NO_PATH_REASON", "FollowerStatus", "PlanFollower", "corner_speed_caps",
+           "resume_index"]
