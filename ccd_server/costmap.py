@@ -1,0 +1,314 @@
+"""Cost field: lethal points and node weights on the fine raster, for one robot.
+
+Theory of operation
+-------------------
+The fuzzy map gives, per raster point, the memberships S (safe) and U (unsafe). One robot (a
+disc of radius ``robot_radius_m``) turns them into what the planner needs (MODEL.md, "Planning
+on the fuzzy map"):
+
+- **lethal** ``L(p)``: the robot centred at p would touch a point with ``S < safe_threshold``, or
+  would stick out of the raster. ``L = dilate(S < threshold, disc)``, i.e. the erosion (min
+  filter) of S by the footprint disc, with everything outside the raster counted as unsafe.
+  The disc holds the offsets ``(di, dj)`` with ``di^2 + dj^2 <= (radius_m / resolution_m)^2``.
+  It is computed exactly and vectorised: per row, the horizontal distance ``hd`` to the nearest
+  unsafe point (two running max/min accumulations); then p is lethal iff some row offset ``di``
+  has ``hd[i + di, j] <= half_width(di)``. That is ``2R + 1`` array comparisons for a footprint
+  of R points, whatever the raster size.
+- **weight** ``W(p) = 1 + risk_weight * q(U)``, ``q(U) = round(U / cost_step) * cost_step``:
+  quantised so sensor noise does not change the costs (and trigger repairs) on every update.
+  NaN U counts as 1 (unknown is never safe); U is clipped to [0, 1].
+- **overlays** (dynamic, per robot): other robots' footprints grown by this robot's radius are
+  forced lethal; this robot's own current footprint is forced non-lethal (it wins over the
+  others) so the robot can always start, even when its own echo darkened the map under it.
+  Effective ``lethal = (L | others) & ~cleared``.
+
+Every mutator returns the flat (row-major) indices whose effective lethal flag or weight really
+changed, found by diffing a recomputed window against the stored arrays. Those indices are
+exactly the input of :meth:`ccd_server.planner.IncrementalPlanner.update`. A map change inside
+a dirty region R can change lethal flags only inside R grown by the footprint radius, so only
+that window is recomputed (the S it reads extends one more radius, padded as unsafe outside).
+
+Before the first :meth:`CostField.update` everything is lethal and weights are those of U = 1.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from .config import PlannerConfig
+from .geometry import Grid
+from .regions import DirtyRegion
+
+_FAR = 1 << 30  # "no unsafe point in this row": larger than any raster width
+_EPS = 1e-9  # tolerance on the disc boundary (radius an exact multiple of the resolution)
+
+
+def disc_half_widths(radius_pts: float) -> np.ndarray:
+    """Half-widths of a raster disc, row by row.
+
+    Parameters
+    ----------
+    radius_pts : float
+        Disc radius in raster points (metres / resolution), >= 0.
+
+    Returns
+    -------
+    np.ndarray
+        Shape (2R + 1,), int64, with ``R = floor(radius_pts)``: entry ``R + di`` is the largest
+        ``dj`` with ``di^2 + dj^2 <= radius_pts^2``.
+    """
+    r = int(np.floor(radius_pts + _EPS))
+    di = np.arange(-r, r + 1, dtype=float)
+    return np.floor(np.sqrt(np.maximum(radius_pts**2 - di**2, 0.0)) + _EPS).astype(np.int64)
+
+
+def dilate_disc(bad: np.ndarray, radius_pts: float, outside: bool = False) -> np.ndarray:
+    """Points within ``radius_pts`` of a True point of ``bad`` (disc dilation), same shape.
+
+    Parameters
+    ----------
+    bad : np.ndarray
+        Shape (h, w), bool.
+    radius_pts : float
+        Disc radius in raster points (metres / resolution).
+    outside : bool
+        What lies beyond the array's edges: False (nothing) or True (every point there is bad,
+        so a band of width R along the edges comes out True).
+
+    Returns
+    -------
+    np.ndarray
+        Shape (h, w), bool.
+    """
+    r = int(np.floor(radius_pts + _EPS))
+    padded = np.pad(np.asarray(bad, dtype=bool), r, constant_values=outside)
+    return _dilate_inner(padded, radius_pts)
+
+
+def _dilate_inner(bad: np.ndarray, radius_pts: float) -> np.ndarray:
+    """Disc dilation of an already padded mask: the result drops the R-point margin.
+
+    ``bad`` has shape (h, w) including a margin of R = floor(radius_pts) points on every side;
+    the result, shape (h - 2R, w - 2R), covers the inner part only.
+    """
+    half = disc_half_widths(radius_pts)
+    r = (len(half) - 1) // 2
+    h, w = bad.shape
+    oh, ow = h - 2 * r, w - 2 * r
+    if oh <= 0 or ow <= 0:
+        return np.zeros((max(oh, 0), max(ow, 0)), dtype=bool)
+    idx = np.arange(w, dtype=np.int32)
+    last = np.maximum.accumulate(np.where(bad, idx, np.int32(-_FAR)), axis=1)
+    nxt = np.minimum.accumulate(np.where(bad, idx, np.int32(_FAR))[:, ::-1], axis=1)[:, ::-1]
+    hd = np.minimum(idx - last, nxt - idx)  # horizontal distance to the nearest bad point
+    out = np.zeros((oh, ow), dtype=bool)
+    for k in range(2 * r + 1):  # k = di + R
+        out |= hd[k:k + oh, r:r + ow] <= half[k]
+    return out
+
+
+def raster_position(grid: Grid, x_m: float, y_m: float) -> tuple[float, float]:
+    """Fractional raster coordinates (row, col) of a world point (row 0 = top, unclipped)."""
+    return ((grid.height_m - y_m) / grid.resolution_m - 0.5, x_m / grid.resolution_m - 0.5)
+
+
+class CostField:
+    """Lethal flags and node weights of one robot on the fine raster.
+
+    Parameters
+    ----------
+    shape : tuple of int
+        Raster shape ``(rows, cols)``; row 0 is the top of the area.
+    resolution_m : float
+        Raster spacing, metres.
+    planner : PlannerConfig
+        ``safe_threshold``, ``risk_weight`` and ``cost_step`` are used.
+    robot_radius_m : float
+        This robot's radius, metres (its footprint disc).
+    """
+
+    def __init__(self, shape: tuple[int, int], resolution_m: float, planner: PlannerConfig,
+                 robot_radius_m: float) -> None:
+        if resolution_m <= 0 or robot_radius_m < 0:
+            raise ValueError("resolution_m must be > 0 and robot_radius_m >= 0")
+        self.shape = (int(shape[0]), int(shape[1]))
+        self.resolution_m = float(resolution_m)
+        self.config = planner
+        self.robot_radius_m = float(robot_radius_m)
+        self.radius_pts = self.robot_radius_m / self.resolution_m
+        self.margin = int(np.floor(self.radius_pts + _EPS))
+        self._base = np.ones(self.shape, dtype=bool)       # footprint test on S alone
+        self._others = np.zeros(self.shape, dtype=bool)    # other robots' grown footprints
+        self._cleared = np.zeros(self.shape, dtype=bool)   # this robot's own footprint
+        self._lethal = np.ones(self.shape, dtype=bool)     # effective
+        self._weight = np.full(self.shape, 1.0 + planner.risk_weight, dtype=np.float64)
+        self._filled = False
+        self._disc_boxes: list[DirtyRegion] = []
+        self._cleared_box = DirtyRegion.none()
+
+    # ---- read-only views ----------------------------------------------------------------------
+    @property
+    def lethal(self) -> np.ndarray:
+        """Effective lethal flags, shape ``self.shape``, bool, read-only view."""
+        v = self._lethal.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def weight(self) -> np.ndarray:
+        """Node weights (>= 1, dimensionless), shape ``self.shape``, float64, read-only view."""
+        v = self._weight.view()
+        v.flags.writeable = False
+        return v
+
+    # ---- map input ----------------------------------------------------------------------------
+    def quantised_weight(self, u: np.ndarray) -> np.ndarray:
+        """``1 + risk_weight * round(U / cost_step) * cost_step`` (NaN -> 1, clipped to [0, 1])."""
+        step = self.config.cost_step
+        q = np.round(np.clip(np.nan_to_num(u, nan=1.0), 0.0, 1.0) / step) * step
+        return 1.0 + self.config.risk_weight * q
+
+    def footprint_lethal(self, s: np.ndarray, window: DirtyRegion) -> np.ndarray:
+        """Footprint test on S inside ``window``: shape (window rows, window cols), bool."""
+        m = self.margin
+        rows, cols = self.shape
+        r0, r1, c0, c1 = window.row0 - m, window.row1 + m, window.col0 - m, window.col1 + m
+        bad = np.ones((r1 - r0, c1 - c0), dtype=bool)  # outside the raster: unsafe
+        ir0, ir1, ic0, ic1 = max(r0, 0), min(r1, rows), max(c0, 0), min(c1, cols)
+        bad[ir0 - r0:ir1 - r0, ic0 - c0:ic1 - c0] = ~(s[ir0:ir1, ic0:ic1] >= self.config.safe_threshold)
+        return _dilate_inner(bad, self.radius_pts)
+
+    def update(self, s: np.ndarray, u: np.ndarray, region: DirtyRegion | None) -> np.ndarray:
+        """Take a new fuzzy map; return the flat indices whose lethal flag or weight changed.
+
+        Parameters
+        ----------
+        s, u : np.ndarray
+            Safe and unsafe memberships, shape ``self.shape``, float (NaN = unknown).
+        region : DirtyRegion or None
+            Where S or U changed since the previous call; None (and always the first call)
+            means the whole raster.
+
+        Returns
+        -------
+        np.ndarray
+            Shape (k,), int64, sorted flat row-major indices.
+        """
+        s = np.asarray(s)
+        u = np.asarray(u)
+        if s.shape != self.shape or u.shape != self.shape:
+            raise ValueError(f"S and U must have shape {self.shape}, got {s.shape} and {u.shape}")
+        if region is None or not self._filled:
+            window = DirtyRegion.full(self.shape)
+        else:
+            window = region.expanded(self.margin, self.shape)
+        self._filled = True
+        if window.is_empty:
+            return np.empty(0, dtype=np.int64)
+        sl = window.slices
+        self._base[sl] = self.footprint_lethal(s, window)
+        new_w = self.quantised_weight(u[sl])
+        return self._refresh(window, new_w)
+
+    # ---- overlays -----------------------------------------------------------------------------
+    def _disc_points(self, center_rc: tuple[float, float], radius_m: float
+                     ) -> tuple[DirtyRegion, np.ndarray]:
+        """Bounding box (clipped) and mask of the raster points within ``radius_m`` of a centre."""
+        rp = radius_m / self.resolution_m
+        cr, cc = float(center_rc[0]), float(center_rc[1])
+        box = DirtyRegion(int(np.floor(cr - rp)), int(np.floor(cr + rp)) + 2,
+                          int(np.floor(cc - rp)), int(np.floor(cc + rp)) + 2)
+        box = box.expanded(0, self.shape)  # clip to the raster
+        if box.is_empty:
+            return DirtyRegion.none(), np.zeros((0, 0), dtype=bool)
+        ii = np.arange(box.row0, box.row1)[:, None] - cr
+        jj = np.arange(box.col0, box.col1)[None, :] - cc
+        return box, ii**2 + jj**2 <= rp**2 + _EPS
+
+    def set_lethal_discs(self, centers_rc: np.ndarray | Sequence, radii_m: np.ndarray | Sequence
+                         ) -> np.ndarray:
+        """Replace the other robots' footprints; return the flat indices that changed.
+
+        Parameters
+        ----------
+        centers_rc : array_like
+            Shape (n, 2), float: fractional raster (row, col) of each other robot's centre
+            (see :func:`raster_position`).
+        radii_m : array_like
+            Shape (n,), the other robots' radii, metres. Each disc gets this robot's radius added.
+        """
+        centers = np.asarray(centers_rc, dtype=float).reshape(-1, 2)
+        radii = np.asarray(radii_m, dtype=float).reshape(-1)
+        if len(radii) != len(centers):
+            raise ValueError("centers_rc and radii_m must have the same length")
+        dirty = list(self._disc_boxes)
+        for box in dirty:
+            self._others[box.slices] = False
+        self._disc_boxes = []
+        for c, r in zip(centers, radii):
+            box, mask = self._disc_points(c, r + self.robot_radius_m)
+            if not box.is_empty:
+                self._others[box.slices] |= mask
+                self._disc_boxes.append(box)
+        return self._refresh_boxes(dirty + self._disc_boxes)
+
+    def set_cleared_disc(self, center_rc: tuple[float, float] | None,
+                         radius_m: float | None = None) -> np.ndarray:
+        """Force this robot's own footprint non-lethal (None: no such overlay).
+
+        Parameters
+        ----------
+        center_rc : (float, float) or None
+            Fractional raster (row, col) of this robot's centre. The nearest raster point is
+            always cleared, whatever the radius.
+        radius_m : float, optional
+            Radius of the cleared disc, metres; default this robot's radius.
+
+        Returns
+        -------
+        np.ndarray
+            Flat indices that changed, shape (k,), int64.
+        """
+        dirty = [self._cleared_box]
+        self._cleared[self._cleared_box.slices] = False
+        self._cleared_box = DirtyRegion.none()
+        if center_rc is not None:
+            r = self.robot_radius_m if radius_m is None else float(radius_m)
+            box, mask = self._disc_points(center_rc, r)
+            ni, nj = int(np.rint(center_rc[0])), int(np.rint(center_rc[1]))
+            if 0 <= ni < self.shape[0] and 0 <= nj < self.shape[1]:
+                near = DirtyRegion(ni, ni + 1, nj, nj + 1)
+                if box.is_empty:
+                    box, mask = near, np.ones((1, 1), dtype=bool)
+                else:
+                    grown = box.union(near)
+                    full = np.zeros((grown.row1 - grown.row0, grown.col1 - grown.col0), dtype=bool)
+                    full[box.row0 - grown.row0:box.row1 - grown.row0,
+                         box.col0 - grown.col0:box.col1 - grown.col0] = mask
+                    full[ni - grown.row0, nj - grown.col0] = True
+                    box, mask = grown, full
+            if not box.is_empty:
+                self._cleared[box.slices] = mask
+                self._cleared_box = box
+        return self._refresh_boxes(dirty + [self._cleared_box])
+
+    # ---- internals ----------------------------------------------------------------------------
+    def _refresh(self, window: DirtyRegion, new_weight: np.ndarray | None = None) -> np.ndarray:
+        """Recompute the effective arrays inside ``window``; flat indices that changed."""
+        sl = window.slices
+        eff = (self._base[sl] | self._others[sl]) & ~self._cleared[sl]
+        changed = eff != self._lethal[sl]
+        if new_weight is not None:
+            changed |= new_weight != self._weight[sl]
+            self._weight[sl] = new_weight
+        self._lethal[sl] = eff
+        i, j = np.nonzero(changed)
+        return ((i + window.row0) * self.shape[1] + (j + window.col0)).astype(np.int64)
+
+    def _refresh_boxes(self, boxes: list[DirtyRegion]) -> np.ndarray:
+        parts = [self._refresh(b) for b in boxes if not b.is_empty]
+        if not parts:
+            return np.empty(0, dtype=np.int64)
+        return np.unique(np.concatenate(parts))
