@@ -225,6 +225,9 @@ class PlannerConfig(_Model):
     cost_step: float = Field(0.05, gt=0, le=1, description="U is quantised to this step")
     replan_min_interval_s: float = Field(0.05, ge=0, description="bounded replanning rate")
     corridor_m: float = Field(0.1, ge=0, description="map changes this close to the path replan")
+    own_body_margin_m: float = Field(
+        0.05, ge=0, description="map points within robot radius + this of the robot are its own body"
+    )
 
 
 class RobotConfig(_Model):
@@ -237,6 +240,9 @@ class RobotConfig(_Model):
     waypoint_tolerance_m: float = Field(0.03, gt=0)
     stale_plan_s: float = Field(1.0, gt=0, description="stop when no valid plan for this long")
     local_sensing_range_m: float = Field(0.5, gt=0, description="--local-only sensing range")
+    local_inflation_m: float = Field(
+        0.1, ge=0, description="--local-only: clearance kept from seen obstacles beyond the radius"
+    )
     start_cell: int | None = Field(None, ge=1)
     goal_cell: int | None = Field(None, ge=1)
 
@@ -250,10 +256,17 @@ class NetworkConfig(_Model):
     """Zenoh session settings shared by every process of a scenario."""
 
     prefix: str = Field("wsn", pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
-    listen: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:0"],
+        description="every process listens (loopback, any free port) so gossip can link peers",
+    )
     connect: list[str] = Field(default_factory=list)
     multicast_scouting: bool = Field(False, description="off: peers meet only via endpoints")
+    gossip_scouting: bool = Field(
+        True, description="peers learn each other's endpoints over their links (not multicast)"
+    )
     lease_s: float = Field(1.0, gt=0, description="a hung peer is declared dead after this")
+    connect_retry_max_s: float = Field(0.5, gt=0, description="retry period toward a missing peer")
 
 
 class NodesConfig(_Model):

@@ -1,0 +1,133 @@
+"""``ccd-server``: the central control device.
+
+::
+
+    ccd-server build-map --config FILE --rounds N --out map.npz [--png map.png]
+    ccd-server run --config FILE [--listen EP] [--connect EP] [--no-nav]
+
+``build-map`` is the paper's first experiment offline (one process, no network). ``run`` is the
+live asyncio service: the fuzzy global map from the sensor network, and robot navigation on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .cli_common import add_common_options, exit_on_config_error, load_scenario, network_overrides, setup_logging
+from .errors import ConfigError
+
+log = logging.getLogger("ccd_server")
+
+
+def cmd_build_map(args) -> int:
+    from .offline import build_map
+
+    cfg = load_scenario(args)
+    if args.rounds < 1:
+        raise ConfigError("--rounds must be >= 1")
+    out = Path(args.out)
+    if not out.parent.exists():
+        raise ConfigError(f"--out: folder {out.parent} does not exist")
+    step = max(1, args.rounds // 10)
+
+    def progress(k: int, n: int) -> None:
+        if k % step == 0 or k == n:
+            print(f"round {k}/{n}", file=sys.stderr, flush=True)
+
+    arrays, timings = build_map(cfg, args.rounds, progress=progress)
+    np.savez_compressed(out, **arrays)
+    summary = {"out": str(out), **{k: round(v, 4) for k, v in timings.items()},
+               "readings_per_s": round(timings["readings"] / max(timings["map_update_s"], 1e-9))}
+    if args.png:
+        from .figures import plot_static_map
+
+        plot_static_map(arrays, Path(args.png), title=cfg.name)
+        summary["png"] = args.png
+    print(json.dumps(summary))
+    return 0
+
+
+async def _serve(cfg, args) -> int:
+    from .bus import Bus
+    from .map_service import MapService
+
+    listen, connect = network_overrides(cfg, args)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    bus = Bus.open(cfg.network, listen=listen, connect=connect)
+    try:
+        maps = MapService(cfg, bus, with_baselines=not args.no_baselines)
+        await maps.start()
+        nav = None
+        if not args.no_nav:
+            from .nav_service import NavService
+
+            nav = NavService(cfg, bus, maps)
+            await nav.start()
+        log.info("ccd-server running (listen %s, connect %s); Ctrl-C to stop", listen, connect)
+        started = time.monotonic()
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=args.report_s)
+            except asyncio.TimeoutError:
+                st = maps.core.status(robots=maps.robot_ids())
+                log.info("up %.0fs: map v%d, %d nodes, %d sensors alive, readings applied %d "
+                         "filtered %d rejected %d dropped %d lost %d",
+                         time.monotonic() - started, st.map_version, st.nodes_alive, st.sensors_alive,
+                         st.readings_applied, st.readings_filtered, st.readings_rejected,
+                         st.readings_dropped, st.readings_lost)
+            if args.duration is not None and time.monotonic() - started >= args.duration:
+                break
+        if nav is not None:
+            await nav.stop()
+        await maps.stop()
+    finally:
+        bus.close()
+    log.info("ccd-server stopped")
+    return 0
+
+
+def cmd_run(args) -> int:
+    cfg = load_scenario(args)
+    return asyncio.run(_serve(cfg, args))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="ccd-server", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    b = sub.add_parser("build-map", help="simulate N rounds offline and write the maps")
+    add_common_options(b)
+    b.add_argument("--rounds", type=int, required=True)
+    b.add_argument("--out", required=True, help="output .npz")
+    b.add_argument("--png", default=None, help="also draw the fuzzy map and the occupancy grid")
+    b.set_defaults(func=cmd_build_map)
+    r = sub.add_parser("run", help="run the live CCD service")
+    add_common_options(r)
+    r.add_argument("--no-nav", action="store_true", help="map only, no robot navigation")
+    r.add_argument("--no-baselines", action="store_true", help="skip the log-odds baseline (faster)")
+    r.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    r.add_argument("--report-s", type=float, default=10.0, help="status log period, seconds")
+    r.set_defaults(func=cmd_run)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    with exit_on_config_error():
+        return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,189 @@
+"""The CCD's live map service: Zenoh in, ``MapCore`` in the middle, Zenoh out (asyncio shell).
+
+Threads: Zenoh callbacks only push into ``AsyncInbox`` buffers; every state change happens on
+the event loop in one drain per burst. Blocking Zenoh calls (``get``) run in the default
+executor. Queryables answer from Zenoh threads by running a snapshot on the loop and waiting
+for it (bounded), so replies never see a half-applied burst.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import collections
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from .bus import AsyncInbox, Bus
+from .config import ScenarioConfig
+from .errors import MessageError
+from .map_core import MapCore
+from .protocol import Keys, MapUpdate, SensorAnnouncement, WorldState, peek_reading_count
+from .regions import DirtyRegion
+
+log = logging.getLogger("ccd_server.service")
+
+QUERY_REPLY_TIMEOUT_S = 5.0
+MAX_PENDING_BATCHES = 20_000
+
+
+class MapService:
+    def __init__(self, cfg: ScenarioConfig, bus: Bus, *, with_baselines: bool = True) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.keys = Keys(cfg.network.prefix)
+        self.core = MapCore(cfg, with_baselines=with_baselines)
+        self.map_listeners: list[Callable[[DirtyRegion], None]] = []
+        self.robot_ids: Callable[[], list[str]] = lambda: []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._readings: AsyncInbox | None = None
+        self._control: AsyncInbox | None = None
+        self._shed: collections.deque = collections.deque()  # batches refused under overload
+        self._pending_update = DirtyRegion.none()
+        self._tasks: list[asyncio.Task] = []
+        self._update_pub = None
+        self._queued_readings = 0  # readings pushed by the Zenoh thread
+        self._taken_readings = 0   # readings the loop has processed
+
+    # ---- start-up -----------------------------------------------------------------------------
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._readings = AsyncInbox(self._loop, self._on_readings, max_items=MAX_PENDING_BATCHES,
+                                    on_overflow=self._shed.append)
+        self._control = AsyncInbox(self._loop, self._on_control)
+        k = self.keys
+        self._update_pub = self.bus.publisher(k.ccd_map_updates, json_payload=True)
+        self.bus.subscribe(k.readings_all, self._on_readings_sample)
+        self.bus.subscribe(k.sensors_all, lambda key, payload: self._control.push(("announce", payload)))
+        self.bus.subscribe(k.world_events_all, lambda key, payload: self._control.push(("world", None)))
+        self.bus.liveliness_subscribe(
+            k.nodes_all, lambda key, alive: self._control.push(("alive" if alive else "dead", k.last_segment(key))))
+        self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.core.to_npz), False))
+        self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(self._status_bytes), True))
+        self._tasks = [asyncio.create_task(self._expire_loop(), name="expire"),
+                       asyncio.create_task(self._publish_loop(), name="updates")]
+        # a CCD that starts after the nodes learns their placements by asking
+        self._spawn_query(k.sensors_all)
+        self._spawn_world_refresh()
+        log.info("map service up: %d sensors configured, raster %s", len(self.core.sensors),
+                 self.core.grid.shape)
+
+    async def stop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            try:
+                await t
+            except (asyncio.CancelledError, Exception):
+                pass
+        for inbox in (self._readings, self._control):
+            if inbox is not None:
+                inbox.close()
+
+    def _on_readings_sample(self, key: str, payload: bytes) -> None:
+        """Zenoh thread: queue the batch (one subscriber, one thread: the counter is safe)."""
+        self._queued_readings += peek_reading_count(payload) or 0
+        self._readings.push((self.keys.last_segment(key), payload))
+
+    # ---- loop-side handlers -------------------------------------------------------------------
+    def _on_readings(self, items: list[tuple[str, bytes]]) -> None:
+        while self._shed:
+            self.core.drop_batch(self._shed.popleft()[1])
+        before = self.core.counters.received
+        dirty = self.core.on_batches(items)
+        self._taken_readings += self.core.counters.received - before
+        self._changed(dirty)
+
+    def _changed(self, dirty: DirtyRegion) -> None:
+        if dirty.is_empty:
+            return
+        self._pending_update = self._pending_update.union(dirty)
+        for fn in self.map_listeners:
+            fn(dirty)
+
+    def _on_control(self, items: list) -> None:
+        for kind, arg in items:
+            if kind == "announce":
+                try:
+                    self.core.on_announcement(SensorAnnouncement.from_bytes(arg))
+                except MessageError as err:
+                    log.warning("ignored a malformed sensor announcement: %s", err)
+            elif kind == "alive":
+                self.core.on_node_alive(arg)
+                self._spawn_query(self.keys.sensors(arg))
+            elif kind == "dead":
+                self._changed(self.core.on_node_dead(arg))
+            elif kind == "world":
+                self._spawn_world_refresh()
+            elif kind == "truth":
+                self.core.truth = arg
+
+    def _spawn_query(self, selector: str) -> None:
+        async def run():
+            replies = await self._loop.run_in_executor(None, self.bus.get, selector, 2.0)
+            for _key, payload in replies:
+                self._control.push(("announce", payload))
+        asyncio.ensure_future(run())
+
+    def _spawn_world_refresh(self) -> None:
+        """Simulation only: rasterise the nodes' world as ground truth for the map file."""
+        from sensor_nodes.world import shape_contains, parse_shape
+
+        grid = self.core.grid
+
+        def fetch():
+            replies = self.bus.get(self.keys.world_state_all, 2.0)
+            if not replies:
+                return None
+            try:
+                state = WorldState.from_bytes(replies[0][1])
+            except MessageError:
+                return None
+            X, Y = grid.world_points()
+            truth = np.zeros(grid.shape, dtype=np.uint8)
+            for ob in state.obstacles:
+                try:
+                    truth |= shape_contains(parse_shape(ob["shape"]), X, Y).astype(np.uint8)
+                except (KeyError, ValueError, TypeError):
+                    continue
+            return truth
+
+        async def run():
+            truth = await self._loop.run_in_executor(None, fetch)
+            if truth is not None:
+                self._control.push(("truth", truth))
+        asyncio.ensure_future(run())
+
+    async def _expire_loop(self) -> None:
+        period = self.cfg.ccd.expire_interval_s
+        while True:
+            await asyncio.sleep(period)
+            self._changed(self.core.expire(time.time()))
+
+    async def _publish_loop(self) -> None:
+        period = self.cfg.ccd.update_publish_interval_s
+        while True:
+            await asyncio.sleep(period)
+            region, self._pending_update = self._pending_update, DirtyRegion.none()
+            if region.is_empty:
+                continue
+            S = self.core.map.sets(region).S
+            msg = MapUpdate(map_version=self.core.version, region=region.as_list(),
+                            shape=list(self.core.grid.shape), resolution_m=self.core.grid.resolution_m,
+                            safe_u8_b64=base64.b64encode(np.round(S * 255).astype(np.uint8).tobytes()).decode(),
+                            stamp=time.time())
+            self._update_pub.put(msg.to_bytes())
+
+    # ---- queryable helpers (called on Zenoh threads) --------------------------------------------
+    def _status_bytes(self) -> bytes:
+        pending = max(0, self._queued_readings - self._taken_readings - self.core.counters.dropped)
+        return self.core.status(pending=pending, robots=self.robot_ids()).to_bytes()
+
+    def _in_loop(self, fn: Callable[[], bytes]) -> bytes:
+        async def call():
+            return fn()
+        fut = asyncio.run_coroutine_threadsafe(call(), self._loop)
+        return fut.result(timeout=QUERY_REPLY_TIMEOUT_S)

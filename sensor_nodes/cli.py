@@ -1,0 +1,254 @@
+"""``sensor-nodes``: run simulated sensor-node processes, and send world commands from the shell.
+
+::
+
+    sensor-nodes run --config FILE [--nodes K] [--node-index I] [--connect EP] [--listen EP]
+    sensor-nodes world add ID (--rect X0,Y0,X1,Y1 | --circle X,Y,R | --polygon "X,Y X,Y X,Y ...")
+    sensor-nodes world remove ID
+    sensor-nodes world list
+
+``run`` without ``--node-index`` starts K child processes (separate interpreters, never a fork
+after Zenoh is up) that split the scenario's sensors in contiguous shares, and supervises them;
+with ``--node-index I`` it runs only the I-th share in this process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+from ccd_server.cli_common import (
+    add_common_options,
+    exit_on_config_error,
+    install_stop_signals,
+    load_scenario,
+    network_overrides,
+    setup_logging,
+)
+from ccd_server.config import ScenarioConfig, dump_config
+from ccd_server.errors import ConfigError, MessageError
+from ccd_server.geometry import scenario_sensors
+from ccd_server.protocol import Keys, WorldCommand, WorldState
+
+log = logging.getLogger("sensor_nodes")
+
+
+# ---- run ---------------------------------------------------------------------------------------
+
+
+def _run_one(cfg: ScenarioConfig, args) -> int:
+    from ccd_server.bus import Bus
+
+    from .node import SensorNode, node_id_for, node_share
+
+    n = len(scenario_sensors(cfg))
+    share = node_share(n, args.nodes, args.node_index)
+    node_id = args.node_id or node_id_for(args.node_index)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    listen, connect = network_overrides(cfg, args)
+    epoch = args.epoch if args.epoch is not None else time.time()
+    with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
+        node = SensorNode(cfg, node_id, share, bus, epoch=epoch,
+                          seed=cfg.world.seed + args.node_index, batch_size=args.batch_size)
+        node.start()
+        counters = node.run(stop, rate_hz=args.rate, duration_s=args.duration, max_rounds=args.rounds)
+        log.info("%s: stopped after %d rounds, %d readings sent", node_id, counters.rounds,
+                 counters.readings_sent)
+        if args.linger:
+            time.sleep(args.linger)  # let the last samples leave before close() discards them
+    return 0
+
+
+def _spawn_children(cfg: ScenarioConfig, args) -> int:
+    epoch = args.epoch if args.epoch is not None else time.time()
+    resolved = dump_config(cfg)
+    procs = []
+    for i in range(args.nodes):
+        cmd = [sys.executable, "-m", "sensor_nodes.cli", "run", "--config-json", "-",
+               "--nodes", str(args.nodes), "--node-index", str(i), "--epoch", repr(epoch),
+               "--log-level", args.log_level]
+        for flag, value in (("--rate", args.rate), ("--duration", args.duration),
+                            ("--rounds", args.rounds), ("--batch-size", args.batch_size),
+                            ("--linger", args.linger)):
+            if value is not None:
+                cmd += [flag, str(value)]
+        for ep in args.connect or []:
+            cmd += ["--connect", ep]
+        p = subprocess.Popen(cmd, stdin=subprocess.PIPE, env=os.environ.copy())
+        p.stdin.write(resolved.encode())
+        p.stdin.close()
+        procs.append(p)
+    log.info("started %d node processes: %s", len(procs), ", ".join(str(p.pid) for p in procs))
+    stop = threading.Event()
+    install_stop_signals(stop)
+    rc = 0
+    while not stop.is_set():
+        codes = [p.poll() for p in procs]
+        if all(c is not None for c in codes):
+            rc = max(abs(c) for c in codes)
+            break
+        stop.wait(0.2)
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.time() + 5
+    for p in procs:
+        try:
+            p.wait(max(0.1, deadline - time.time()))
+        except subprocess.TimeoutExpired:
+            log.warning("node process %d did not stop, killing it", p.pid)
+            p.kill()
+            p.wait()
+    return rc
+
+
+def cmd_run(args) -> int:
+    cfg = load_scenario(args)
+    if args.nodes < 1:
+        raise ConfigError("--nodes must be >= 1")
+    if args.node_index is not None:
+        return _run_one(cfg, args)
+    if args.listen:
+        raise ConfigError("--listen needs --node-index (each child would need its own endpoint)")
+    return _spawn_children(cfg, args)
+
+
+# ---- world ----------------------------------------------------------------------------------------
+
+
+def _floats(text: str, n: int | None, what: str) -> list[float]:
+    try:
+        vals = [float(v) for v in text.replace(" ", ",").split(",") if v]
+    except ValueError:
+        raise ConfigError(f"{what}: {text!r} is not a list of numbers") from None
+    if n is not None and len(vals) != n:
+        raise ConfigError(f"{what}: expected {n} numbers, got {len(vals)}")
+    return vals
+
+
+def _shape_from_args(args) -> dict:
+    given = [s for s in (args.rect, args.circle, args.polygon) if s is not None]
+    if len(given) != 1:
+        raise ConfigError("world add needs exactly one of --rect, --circle, --polygon")
+    if args.rect is not None:
+        x0, y0, x1, y1 = _floats(args.rect, 4, "--rect")
+        return {"type": "rect", "min": [x0, y0], "max": [x1, y1]}
+    if args.circle is not None:
+        x, y, r = _floats(args.circle, 3, "--circle")
+        return {"type": "circle", "center": [x, y], "radius": r}
+    pts = _floats(args.polygon, None, "--polygon")
+    if len(pts) < 6 or len(pts) % 2:
+        raise ConfigError("--polygon needs at least three x,y points")
+    return {"type": "polygon", "points": [pts[i:i + 2] for i in range(0, len(pts), 2)]}
+
+
+def _query_states(bus, keys: Keys, timeout_s: float) -> list[WorldState]:
+    states = []
+    for _key, payload in bus.get(keys.world_state_all, timeout_s=timeout_s):
+        try:
+            states.append(WorldState.from_bytes(payload))
+        except MessageError as err:
+            log.warning("ignored a malformed world state: %s", err)
+    return states
+
+
+def cmd_world(args) -> int:
+    from ccd_server.bus import Bus
+
+    cfg = load_scenario(args)
+    keys = Keys(cfg.network.prefix)
+    if args.action == "add":
+        try:
+            cmd = WorldCommand.model_validate({"op": "add", "id": args.id, "shape": _shape_from_args(args)})
+        except Exception as err:  # pydantic ValidationError: a bad shape from the shell
+            raise ConfigError(f"world add: {err}") from None
+    elif args.action == "remove":
+        cmd = WorldCommand(op="remove", id=args.id)
+    else:
+        cmd = None
+    listen, connect = network_overrides(cfg, args)
+    with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
+        deadline = time.time() + args.timeout
+        states: list[WorldState] = []
+        while time.time() < deadline:  # wait until the nodes answer (routes are up)
+            states = _query_states(bus, keys, timeout_s=min(1.0, args.timeout))
+            if states:
+                break
+            time.sleep(0.1)
+        if not states:
+            print(f"error: no sensor node answered within {args.timeout} s", file=sys.stderr)
+            return 1
+        if cmd is None:
+            for st in sorted(states, key=lambda s: s.node_id):
+                print(json.dumps({"node_id": st.node_id, "scenario_t": round(st.scenario_t, 3),
+                                  "obstacles": st.obstacles}))
+            return 0
+        bus.put(keys.world_commands, cmd.to_bytes(), command=True)
+        n_nodes = len(states)
+        while time.time() < deadline:  # confirm every node applied it
+            states = _query_states(bus, keys, timeout_s=1.0)
+            have = [any(o.get("id") == cmd.id for o in st.obstacles) for st in states]
+            done = sum(have) if cmd.op == "add" else sum(not h for h in have)
+            if done >= n_nodes:
+                print(f"{cmd.op} {cmd.id}: applied on {done}/{n_nodes} nodes")
+                return 0
+            time.sleep(0.05)
+        print(f"error: {cmd.op} {cmd.id} not confirmed by all {n_nodes} nodes within {args.timeout} s",
+              file=sys.stderr)
+        return 1
+
+
+# ---- entry ------------------------------------------------------------------------------------------
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="sensor-nodes", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="start sensor-node processes")
+    add_common_options(run)
+    run.add_argument("--nodes", type=int, default=None, help="number of node processes (default: nodes.count)")
+    run.add_argument("--node-index", type=int, default=None, help="run only this share, in this process")
+    run.add_argument("--node-id", default=None, help="node id (default node<index>)")
+    run.add_argument("--rate", type=float, default=None, help="rounds per second (0 = as fast as possible)")
+    run.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    run.add_argument("--rounds", type=int, default=None, help="stop after this many rounds")
+    run.add_argument("--batch-size", type=int, default=None, help="readings per sample (default: one round)")
+    run.add_argument("--epoch", type=float, default=None, help="UNIX time of scenario t=0 (default: now)")
+    run.add_argument("--linger", type=float, default=0.2, help="seconds to wait before closing")
+    run.set_defaults(func=cmd_run)
+
+    world = sub.add_parser("world", help="add, remove or list obstacles of the simulated world")
+    wsub = world.add_subparsers(dest="action", required=True)
+    for action in ("add", "remove", "list"):
+        p = wsub.add_parser(action)
+        add_common_options(p, config_required=False)
+        p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the nodes")
+        if action != "list":
+            p.add_argument("id")
+        if action == "add":
+            p.add_argument("--rect", help="x0,y0,x1,y1 (metres)")
+            p.add_argument("--circle", help="x,y,radius (metres)")
+            p.add_argument("--polygon", help="'x,y x,y x,y ...' (metres)")
+        p.set_defaults(func=cmd_world)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    with exit_on_config_error():
+        if args.command == "run" and args.nodes is None:
+            args.nodes = load_scenario(args).nodes.count
+        return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,216 @@
+"""One sensor-node process: simulate a share of the sensors and publish their readings.
+
+The node is a thin I/O shell around the pure simulation (``world.World`` and
+``sonar.SonarSimulator``): a fixed-rate loop advances the world to the scenario time, reads all
+hosted sensors in one vectorised call and publishes them as one binary batch (or several, with
+``batch_size``). Zenoh callbacks (world commands, robot poses) only queue work; the loop applies
+it, so the world is touched by one thread.
+
+Order at start-up matters for late joiners: queryables first (the node's sensor announcement
+and world state), then the liveliness token, so a CCD that sees the token can always query.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ccd_server.bus import Bus
+from ccd_server.config import ScenarioConfig
+from ccd_server.errors import MessageError
+from ccd_server.geometry import Grid, SensorArray, scenario_sensors
+from ccd_server.protocol import (
+    Keys,
+    Pose,
+    SensorAnnouncement,
+    SensorInfo,
+    WorldCommand,
+    WorldEvent,
+    WorldState,
+    encode_readings,
+)
+
+from .sonar import SonarSimulator
+from .world import World
+
+log = logging.getLogger("sensor_nodes.node")
+
+
+def node_share(n_sensors: int, n_nodes: int, node_index: int) -> np.ndarray:
+    """Positions of the sensors node ``node_index`` of ``n_nodes`` hosts (contiguous blocks)."""
+    if not 0 <= node_index < n_nodes:
+        raise ValueError(f"node index {node_index} is not in 0..{n_nodes - 1}")
+    bounds = np.linspace(0, n_sensors, n_nodes + 1).round().astype(int)
+    return np.arange(bounds[node_index], bounds[node_index + 1])
+
+
+def node_id_for(index: int) -> str:
+    return f"node{index}"
+
+
+@dataclass
+class NodeCounters:
+    rounds: int = 0
+    readings_sent: int = 0
+    readings_dropped_sim: int = 0  # simulated dropouts (never sent, by design)
+    batches_sent: int = 0
+    commands_applied: int = 0
+    commands_malformed: int = 0
+
+
+class SensorNode:
+    """Hosts ``share`` (positions into the scenario's SensorArray) and publishes their readings."""
+
+    def __init__(
+        self,
+        cfg: ScenarioConfig,
+        node_id: str,
+        share: np.ndarray,
+        bus: Bus,
+        *,
+        epoch: float,
+        seed: int | None = None,
+        batch_size: int | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.node_id = node_id
+        self.keys = Keys(cfg.network.prefix)
+        self.bus = bus
+        self.epoch = epoch
+        self.grid = Grid.from_config(cfg.area)
+        all_sensors = scenario_sensors(cfg)
+        self.share = np.asarray(share, dtype=np.int64)
+        self.sensors: SensorArray = all_sensors.subset(self.share)
+        self.world = World(cfg.world, self.grid)
+        self.sonar = SonarSimulator(self.sensors, cfg.sensor_model,
+                                    cfg.world.seed if seed is None else seed)
+        self.seq = np.zeros(len(self.sensors), dtype=np.int64)
+        self.batch_size = batch_size or max(len(self.sensors), 1)
+        self.counters = NodeCounters()
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._world_lock = threading.Lock()
+        self._publisher = None
+        self._events_pub = None
+
+    # ---- wiring -----------------------------------------------------------------------------
+    def announcement(self) -> SensorAnnouncement:
+        s = self.sensors
+        infos = [
+            SensorInfo(id=int(s.ids[i]), x_m=float(s.x_m[i]), y_m=float(s.y_m[i]),
+                       heading_rad=float(s.heading_rad[i]),
+                       aperture_deg=float(np.rad2deg(s.aperture_rad[i])),
+                       max_range_m=float(s.max_range_m[i]))
+            for i in range(len(s))
+        ]
+        return SensorAnnouncement(node_id=self.node_id, sensors=infos, stamp=time.time())
+
+    def start(self) -> None:
+        k = self.keys
+        self.bus.queryable(k.sensors(self.node_id), lambda key, params: (self.announcement().to_bytes(), True))
+        self.bus.queryable(k.world_state(self.node_id), self._world_state_reply)
+        self.bus.subscribe(k.world_commands, lambda key, payload: self._inbox.put(("cmd", payload)))
+        self.bus.subscribe(k.robot_pose_all, lambda key, payload: self._inbox.put(("pose", key, payload)))
+        self._publisher = self.bus.publisher(k.readings(self.node_id))
+        self._events_pub = self.bus.publisher(k.world_events(self.node_id), json_payload=True, command=True)
+        self.bus.put(k.sensors(self.node_id), self.announcement().to_bytes())
+        self.bus.token(k.node_token(self.node_id))
+        log.info("%s: hosting %d sensors, publishing on %s", self.node_id, len(self.sensors),
+                 k.readings(self.node_id))
+
+    def _world_state_reply(self, key: str, params: str):
+        with self._world_lock:
+            obstacles = self.world.snapshot()
+        state = WorldState(node_id=self.node_id, scenario_t=self.scenario_time(), obstacles=obstacles)
+        return state.to_bytes(), True
+
+    def scenario_time(self, now: float | None = None) -> float:
+        return (time.time() if now is None else now) - self.epoch
+
+    # ---- the loop ------------------------------------------------------------------------------
+    def _apply_inbox(self) -> None:
+        """Apply queued world commands and robot poses (events surface in ``world.advance``)."""
+        while True:
+            try:
+                item = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                if item[0] == "cmd":
+                    cmd = WorldCommand.from_bytes(item[1])
+                    with self._world_lock:
+                        if cmd.op == "add":
+                            self.world.add(cmd.id, cmd.shape)
+                        elif not self.world.remove(cmd.id):
+                            log.warning("%s: remove of unknown obstacle %r ignored", self.node_id, cmd.id)
+                    self.counters.commands_applied += 1
+                else:
+                    _, key, payload = item
+                    pose = Pose.from_bytes(payload)
+                    rid = self.keys.robot_of(key)
+                    with self._world_lock:
+                        self.world.set_robot(rid, pose.x, pose.y, self.cfg.robot.radius_m)
+            except MessageError as err:
+                self.counters.commands_malformed += 1
+                log.warning("%s: ignored malformed message: %s", self.node_id, err)
+
+    def tick(self, now: float | None = None) -> int:
+        """One round: apply queued commands, advance the world, publish all hosted readings."""
+        now = time.time() if now is None else now
+        t = self.scenario_time(now)
+        self._apply_inbox()
+        with self._world_lock:
+            events = self.world.advance(t)
+            geometry = self.world.geometry()
+        for ev in events:
+            msg = WorldEvent(node_id=self.node_id, obstacle_id=ev.obstacle_id, op=ev.op,
+                             scenario_t=float(ev.t), stamp=now)
+            self._events_pub.put(msg.to_bytes())
+            log.info("%s: t=%.2fs obstacle %s %s", self.node_id, t, ev.obstacle_id, ev.op)
+        readings = self.sonar.read(geometry)
+        sent = np.flatnonzero(readings.sent)
+        self.counters.readings_dropped_sim += len(self.sensors) - sent.size
+        ids = self.sensors.ids[sent]
+        seqs = self.seq[sent]
+        self.seq[sent] += 1
+        ranges = readings.ranges[sent]
+        stamps = np.full(sent.size, now)
+        for start in range(0, sent.size, self.batch_size):
+            sl = slice(start, start + self.batch_size)
+            self._publisher.put(encode_readings(ids[sl], seqs[sl], stamps[sl], ranges[sl]))
+            self.counters.batches_sent += 1
+        self.counters.readings_sent += int(sent.size)
+        self.counters.rounds += 1
+        return int(sent.size)
+
+    def run(self, stop: threading.Event, *, rate_hz: float | None = None,
+            duration_s: float | None = None, max_rounds: int | None = None) -> NodeCounters:
+        """Tick at ``rate_hz`` (0 = as fast as possible) until ``stop`` is set or a bound is hit."""
+        rate = self.cfg.nodes.rate_hz if rate_hz is None else rate_hz
+        period = 1.0 / rate if rate > 0 else 0.0
+        t_start = time.monotonic()
+        next_t = t_start
+        last_report = t_start
+        while not stop.is_set():
+            self.tick()
+            if max_rounds is not None and self.counters.rounds >= max_rounds:
+                break
+            now = time.monotonic()
+            if duration_s is not None and now - t_start >= duration_s:
+                break
+            if now - last_report >= 10.0:
+                log.info("%s: %d rounds, %d readings sent", self.node_id, self.counters.rounds,
+                         self.counters.readings_sent)
+                last_report = now
+            if period:
+                next_t += period
+                delay = next_t - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                else:
+                    next_t = time.monotonic()  # overrun: do not try to catch up in a burst
+        return self.counters
