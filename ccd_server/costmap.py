@@ -20,7 +20,9 @@ on the fuzzy map"):
 - **overlays** (dynamic, per robot): other robots' footprints grown by this robot's radius are
   forced lethal; this robot's own current footprint is forced non-lethal (it wins over the
   others) so the robot can always start, even when its own echo darkened the map under it.
-  Effective ``lethal = (L | others) & ~cleared``.
+  Effective ``lethal = (L | others) & ~cleared``. Separately, the map points under this robot's
+  own body (its disc plus a margin) count as safe in the footprint test (``set_own_body``): the
+  sensors cannot see under or right behind a robot, and that darkness must not box it in.
 
 Every mutator returns the flat (row-major) indices whose effective lethal flag or weight really
 changed, found by diffing a recomputed window against the stored arrays. Those indices are
@@ -142,6 +144,8 @@ class CostField:
         self._base = np.ones(self.shape, dtype=bool)       # footprint test on S alone
         self._others = np.zeros(self.shape, dtype=bool)    # other robots' grown footprints
         self._cleared = np.zeros(self.shape, dtype=bool)   # this robot's own footprint
+        self._body = np.zeros(self.shape, dtype=bool)      # map points this robot's body covers
+        self._body_box = DirtyRegion.none()
         self._lethal = np.ones(self.shape, dtype=bool)     # effective
         self._weight = np.full(self.shape, 1.0 + planner.risk_weight, dtype=np.float64)
         self._filled = False
@@ -163,6 +167,20 @@ class CostField:
         v.flags.writeable = False
         return v
 
+    @property
+    def others_mask(self) -> np.ndarray:
+        """Points lethal because of other robots' discs, bool, read-only view."""
+        v = self._others.view()
+        v.flags.writeable = False
+        return v
+
+    @property
+    def body_mask(self) -> np.ndarray:
+        """Map points treated as this robot's own body (see ``set_own_body``), read-only view."""
+        v = self._body.view()
+        v.flags.writeable = False
+        return v
+
     # ---- map input ----------------------------------------------------------------------------
     def quantised_weight(self, u: np.ndarray) -> np.ndarray:
         """``1 + risk_weight * round(U / cost_step) * cost_step`` (NaN -> 1, clipped to [0, 1])."""
@@ -177,7 +195,8 @@ class CostField:
         r0, r1, c0, c1 = window.row0 - m, window.row1 + m, window.col0 - m, window.col1 + m
         bad = np.ones((r1 - r0, c1 - c0), dtype=bool)  # outside the raster: unsafe
         ir0, ir1, ic0, ic1 = max(r0, 0), min(r1, rows), max(c0, 0), min(c1, cols)
-        bad[ir0 - r0:ir1 - r0, ic0 - c0:ic1 - c0] = ~(s[ir0:ir1, ic0:ic1] >= self.config.safe_threshold)
+        inside = ~(s[ir0:ir1, ic0:ic1] >= self.config.safe_threshold) & ~self._body[ir0:ir1, ic0:ic1]
+        bad[ir0 - r0:ir1 - r0, ic0 - c0:ic1 - c0] = inside
         return _dilate_inner(bad, self.radius_pts)
 
     def update(self, s: np.ndarray, u: np.ndarray, region: DirtyRegion | None) -> np.ndarray:
@@ -293,6 +312,32 @@ class CostField:
                 self._cleared[box.slices] = mask
                 self._cleared_box = box
         return self._refresh_boxes(dirty + [self._cleared_box])
+
+    def set_own_body(self, center_rc: tuple[float, float] | None, radius_m: float,
+                     s: np.ndarray) -> np.ndarray:
+        """Treat the map points under this robot's body as safe in the footprint test.
+
+        The sensors cannot see under a robot, nor right behind it, so the map is dark there
+        (indeterminate) whatever the robot does; for the robot itself those points are its own
+        body, not an obstacle. Unlike :meth:`set_cleared_disc` (which frees footprint centres),
+        this edits the S the footprint test reads, so the footprint still must fit between the
+        real obstacles around the robot. ``s`` is the current full S raster.
+
+        Returns the flat indices whose effective lethal flag changed, shape (k,), int64.
+        """
+        old = self._body_box
+        self._body[old.slices] = False
+        self._body_box = DirtyRegion.none()
+        if center_rc is not None:
+            box, mask = self._disc_points(center_rc, float(radius_m))
+            if not box.is_empty:
+                self._body[box.slices] = mask
+                self._body_box = box
+        window = old.union(self._body_box).expanded(self.margin, self.shape)
+        if window.is_empty or not self._filled:
+            return np.empty(0, dtype=np.int64)
+        self._base[window.slices] = self.footprint_lethal(np.asarray(s), window)
+        return self._refresh(window)
 
     # ---- internals ----------------------------------------------------------------------------
     def _refresh(self, window: DirtyRegion, new_weight: np.ndarray | None = None) -> np.ndarray:

@@ -1,0 +1,117 @@
+"""``robot-client``: drive a simulated robot along the CCD's plans.
+
+::
+
+    robot-client run --config FILE --robot-id ID --goal CELL|X,Y [--start CELL|X,Y]
+                     [--connect EP] [--local-only] [--duration S] [--trace FILE]
+
+``--local-only`` is the paper's baseline: the robot ignores the CCD's global map and plans from
+its own short-range sensing (``robot.local_sensing_range_m``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import threading
+import time
+from pathlib import Path
+
+from ccd_server.cli_common import (
+    add_common_options,
+    exit_on_config_error,
+    install_stop_signals,
+    load_scenario,
+    network_overrides,
+    setup_logging,
+)
+from ccd_server.errors import ConfigError
+from ccd_server.geometry import Grid
+from ccd_server.protocol import Goal, ROBOT_ID_PATTERN
+
+log = logging.getLogger("robot_client")
+
+
+def parse_place(text: str, grid: Grid, what: str) -> tuple[float, float, int | None]:
+    """'121' (a cell ID) or 'x,y' (metres) -> (x, y, cell or None)."""
+    text = text.strip()
+    try:
+        if "," in text:
+            x, y = (float(v) for v in text.split(","))
+            if not grid.contains(x, y):
+                raise ConfigError(f"{what} ({x}, {y}) is outside the {grid.width_m} x {grid.height_m} m area")
+            return x, y, None
+        cell = int(text)
+    except ValueError:
+        raise ConfigError(f"{what} {text!r} is neither a cell ID nor x,y") from None
+    if not 1 <= cell <= grid.n_cells:
+        raise ConfigError(f"{what} cell {cell} is not in 1..{grid.n_cells}")
+    x, y = grid.cell_center(cell)
+    return x, y, cell
+
+
+def cmd_run(args) -> int:
+    import re
+
+    from ccd_server.bus import Bus
+
+    from .client import RobotClient
+
+    cfg = load_scenario(args)
+    if not re.match(ROBOT_ID_PATTERN, args.robot_id):
+        raise ConfigError(f"--robot-id {args.robot_id!r} must match {ROBOT_ID_PATTERN}")
+    grid = Grid.from_config(cfg.area)
+    goal_text = args.goal or (str(cfg.robot.goal_cell) if cfg.robot.goal_cell else None)
+    start_text = args.start or (str(cfg.robot.start_cell) if cfg.robot.start_cell else None)
+    if goal_text is None:
+        raise ConfigError("--goal is required (or robot.goal_cell in the scenario)")
+    if start_text is None:
+        raise ConfigError("--start is required (or robot.start_cell in the scenario)")
+    gx, gy, gcell = parse_place(goal_text, grid, "--goal")
+    sx, sy, _ = parse_place(start_text, grid, "--start")
+    goal = Goal(cell=gcell) if gcell is not None else Goal(x=gx, y=gy)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    listen, connect = network_overrides(cfg, args)
+    with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
+        client = RobotClient(cfg, bus, args.robot_id, goal, (sx, sy), local_only=args.local_only,
+                             epoch=args.epoch)
+        client.start()
+        log.info("%s: %s mode, from (%.3f, %.3f) to %s", args.robot_id,
+                 "local-only" if args.local_only else "global", sx, sy, goal_text)
+        result = client.run(stop, duration_s=args.duration, stop_on_arrival=not args.stay)
+        if args.trace:
+            Path(args.trace).write_text(result.to_json(), encoding="utf-8")
+        time.sleep(0.1)
+    print(f"{args.robot_id}: {'arrived' if result.arrived else result.status}, "
+          f"{result.distance_m:.2f} m in {result.time_to_goal_s or 0:.2f} s, {len(result.plans)} plans")
+    return 0 if result.arrived else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="robot-client", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="drive one simulated robot")
+    add_common_options(r)
+    r.add_argument("--robot-id", required=True)
+    r.add_argument("--goal", default=None, help="cell ID or x,y metres (default robot.goal_cell)")
+    r.add_argument("--start", default=None, help="cell ID or x,y metres (default robot.start_cell)")
+    r.add_argument("--local-only", action="store_true", help="ignore the CCD: plan from own sensing")
+    r.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
+    r.add_argument("--stay", action="store_true", help="keep running after arriving")
+    r.add_argument("--epoch", type=float, default=None, help="UNIX time of scenario t=0")
+    r.add_argument("--trace", default=None, help="write the run (trajectory, plans) as JSON here")
+    r.set_defaults(func=cmd_run)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.log_level)
+    with exit_on_config_error():
+        return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""End to end: the real CLI processes on loopback, observed with a plain Zenoh session."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from ccd_server.geometry import Grid
+from ccd_server.config import load_config
+
+from conftest import free_port, wait_for_sync
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.e2e
+
+
+def plain_session(endpoint: str) -> zenoh.Session:
+    """A bare zenoh session, configured by hand as an outside client would."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/gossip/enabled", "true")
+    conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return zenoh.open(conf)
+
+
+def query(session: zenoh.Session, key: str) -> bytes | None:
+    for reply in session.get(key, timeout=2.0):
+        if reply.ok is not None:
+            return reply.ok.payload.to_bytes()
+    return None
+
+
+def start(args: list[str], log: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, stdout=open(log, "wb"),
+                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=os.environ.copy())
+
+
+def stop(procs: list[subprocess.Popen]) -> list[int]:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    codes = []
+    for p in procs:
+        try:
+            codes.append(p.wait(timeout=10))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes.append(p.wait())
+            raise AssertionError(f"process {p.args} did not stop on SIGTERM")
+    return codes
+
+
+def test_cli_processes_keep_a_live_map_and_world_commands_reach_it(tmp_path):
+    config = str(ROOT / "configs" / "paper_static.toml")
+    cfg = load_config(config)
+    grid = Grid.from_config(cfg.area)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs = [start(["ccd_server.cli", "run", "--config", config, "--listen", ep, "--no-nav"], tmp_path / "ccd.log"),
+             start(["sensor_nodes.cli", "run", "--config", config, "--nodes", "2", "--connect", ep], tmp_path / "nodes.log")]
+    session = plain_session(ep)
+    try:
+        def warm():
+            raw = query(session, "wsn/ccd/status")
+            st = json.loads(raw) if raw else None
+            return st if st and st["sensors_alive"] == 1600 and st["readings_applied"] > 40 * 1600 else None
+
+        st = wait_for_sync(warm, timeout_s=60, interval_s=0.3, what="CCD status with 1600 live sensors")
+        assert st["nodes_alive"] == 2
+        # a box in the middle of cell 190 (free before)
+        cx, cy = grid.cell_center(190)
+        before = np.load(io.BytesIO(query(session, "wsn/ccd/map")))
+        r, c = grid.point_index(cx, cy)
+        assert before["S"][r, c] >= cfg.planner.safe_threshold
+        add = subprocess.run([sys.executable, "-m", "sensor_nodes.cli", "world", "add", "box1", "--rect",
+                              f"{cx - 0.06},{cy - 0.06},{cx + 0.06},{cy + 0.06}", "--connect", ep],
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert add.returncode == 0, add.stderr
+        assert "applied on 2/2 nodes" in add.stdout
+
+        def blocked():
+            m = np.load(io.BytesIO(query(session, "wsn/ccd/map")))
+            box = m["truth"][r - 1:r + 2, c - 1:c + 2]
+            return m if box.all() and m["S"][r - 1:r + 2, c - 1:c + 2].max() < cfg.planner.safe_threshold else None
+
+        after = wait_for_sync(blocked, timeout_s=10, interval_s=0.2, what="the new box in the map")
+        assert int(after["map_version"]) > int(before["map_version"])
+        listed = subprocess.run([sys.executable, "-m", "sensor_nodes.cli", "world", "list", "--connect", ep],
+                                cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert listed.returncode == 0 and "box1" in listed.stdout
+    finally:
+        session.close()
+        codes = stop(procs)
+    assert codes == [0, 0], [p.read_text()[-2000:] for p in (tmp_path / "ccd.log", tmp_path / "nodes.log")]
+
+
+def test_paper_dynamic_demo_global_reroutes_early_local_only_backtracks(tmp_path):
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "robot_client.demo", "--config", "configs/paper_dynamic.toml",
+                          "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    data = json.loads((out / "paper_dynamic_comparison.json").read_text())
+    rows = {row["mode"]: row for row in data["table"]}
+    g, loc = rows["global"], rows["local_only"]
+    grid = Grid.from_config(load_config(ROOT / "configs" / "paper_dynamic.toml").area)
+    row_of = lambda cell: int(grid.cell_row_col(cell)[0])  # noqa: E731
+    assert g["arrived"] and g["reached_goal_cell"] and not g["entered_obstacle"]
+    assert g["reroute_cell"] is not None and row_of(g["reroute_cell"]) < row_of(101)
+    assert loc["arrived"] and not loc["entered_obstacle"]
+    assert loc["distance_m"] > g["distance_m"]
+    assert (out / "paper_dynamic.png").stat().st_size > 10_000
