@@ -115,7 +115,8 @@ class AggregationConfig(_Model):
     A sensor contributes at most its last ``window_readings`` readings, none older than
     ``window_s``. ``drop_on_jump_m``: when a sensor's new range differs from its previous one by
     more than this, its older window is dropped at once (a new obstacle shows immediately);
-    ``None`` disables that.
+    "no echo" counts as the maximum range here, so an echo flickering at the edge of the range
+    is not a jump. ``None`` disables that.
     """
 
     union: Literal["dombi", "max", "algebraic_sum"] = "dombi"

@@ -226,9 +226,14 @@ def _pop_oldest(s, union, st, cone, par):
 
 
 @njit(cache=True)
-def _jumped(last, r, jump):
-    """A change of kind (no echo / echo / explained echo) or of range by more than ``jump``."""
-    return (math.isnan(last) != math.isnan(r)) or ((last < 0.0) != (r < 0.0)) or abs(last - r) > jump
+def _jumped(last, r, jump, max_range):
+    """A change of range by more than ``jump`` ("no echo" counts as the maximum range, so an
+    echo flickering at the edge of the range is no jump), or between echo and explained echo."""
+    if (last < 0.0) != (r < 0.0):
+        return True
+    a = max_range if math.isnan(last) else abs(last)
+    b = max_range if math.isnan(r) else abs(r)
+    return abs(a - b) > jump
 
 
 @njit(cache=True)
@@ -249,7 +254,7 @@ def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, acc):
         # cone must not wipe the evidence behind it (it would box the robot in, MODEL.md)
         if jump >= 0.0 and fill[s] > 0 and not r < 0.0:
             last = ring_r[s, (head[s] + fill[s] - 1) % w_len]
-            if _jumped(last, r, jump):
+            if _jumped(last, r, jump, cone[5][s]):
                 while fill[s] > 0:
                     _pop_oldest(s, union, st, cone, par)
                     changes += 1
@@ -447,6 +452,19 @@ class FuzzyMap(_MapViews):
         stale = has[self._ring_t[has, self._head[has]] < cutoff]
         return self._drop(stale.astype(np.int64), cutoff)
 
+    def hold(self, sensor_index, stamps) -> None:
+        """Keep some sensors' current windows alive as of ``stamps`` (no evidence changes).
+
+        For a sensor whose echo a known robot explains: that reading says nothing new about
+        the static world, so the sensor's earlier evidence is held (re-stamped) instead of
+        expiring, until the sensor sees past the robot again. Readings applied later still
+        push the held ones out of the window in order.
+        """
+        idx = _check_index(len(self.sensors), sensor_index)
+        t = np.broadcast_to(np.asarray(stamps, dtype=np.float64), idx.shape)
+        if idx.size:
+            self._ring_t[idx, :] = np.maximum(self._ring_t[idx, :], t[:, None])
+
     def forget(self, sensor_index) -> DirtyRegion:
         """Drop all evidence of some sensors (int positions): their area returns to indeterminate."""
         return self._drop(np.unique(_check_index(len(self.sensors), sensor_index)), math.inf)
@@ -579,8 +597,10 @@ class ReferenceFuzzyMap(_MapViews):
                 self._pop(s)
             if win and agg.drop_on_jump_m is not None and not r < 0:  # see _apply_kernel
                 last = win[-1][0]
-                if (math.isnan(last) != math.isnan(r) or (last < 0) != (r < 0)
-                        or abs(last - r) > agg.drop_on_jump_m):
+                far = float(self.cones.max_range_m[s])
+                a = far if math.isnan(last) else abs(last)
+                b = far if math.isnan(r) else abs(r)
+                if (last < 0) != (r < 0) or abs(a - b) > agg.drop_on_jump_m:
                     while win:
                         self._pop(s)
             if len(win) == agg.window_readings:

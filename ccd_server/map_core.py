@@ -6,7 +6,7 @@ payloads and publishes what it returns; tests drive it directly with bytes.
 
 Accounting invariant (checked by tests): every reading of every batch that reaches
 ``on_batches`` ends in exactly one of ``applied``, ``filtered`` (applied, but explained by a
-robot, so no occupied evidence), ``rejected`` (with a reason) or ``dropped`` (a batch the CCD
+robot: the sensor's earlier evidence is held instead), ``rejected`` (with a reason) or ``dropped`` (a batch the CCD
 had to shed under overload, counted from its header). Readings missing by sequence gaps were
 never received; they are counted apart as ``lost``.
 """
@@ -130,14 +130,13 @@ class MapCore:
         explained = robot_explained(self.sensors, idx, rng, self.robot_discs,
                                     self.cfg.ccd.robot_echo_margin_m)
         n_explained = int(explained.sum())
-        if n_explained:
-            rng = rng.copy()
-            rng[explained] = -rng[explained]  # FuzzyMap: negative range = echo without O evidence
         c.filtered += n_explained
         c.applied += idx.size - n_explained
-        dirty = self.map.apply(idx, rng, stp)
+        if n_explained:  # the robot hides what is behind it: hold what the sensor knew before
+            self.map.hold(idx[explained], stp[explained])
+        keep = ~explained
+        dirty = self.map.apply(idx[keep], rng[keep], stp[keep])
         if self.logodds is not None:
-            keep = ~explained
             self.logodds.apply(idx[keep], rng[keep])
         return dirty
 

@@ -237,7 +237,9 @@ class Navigator:
         if tr.new_goal:
             reason = "new_goal"
         elif isinstance(new, NoPath):
-            if not (isinstance(tr.plan, NoPath) and tr.plan.reason == new.reason):
+            if isinstance(tr.plan, Plan) and not self._really_blocked(tr, _remaining(old_path, start)):
+                reason = None  # a flicker (e.g. at the goal's edge): keep driving the current plan
+            elif not (isinstance(tr.plan, NoPath) and tr.plan.reason == new.reason):
                 reason = "no_path"
         elif not isinstance(tr.plan, Plan):
             reason = "map_changed"

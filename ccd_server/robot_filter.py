@@ -2,9 +2,12 @@
 
 The sensors see robots too. A robot must not be blocked by its own echo, so the CCD marks a
 reading as *robot-explained* when a known robot disc lies in that sensor's cone and the range
-matches the distance to the disc within a margin. Such readings still say "empty up to the
-echo" but give no occupied evidence; robots enter each other's plans as obstacles through their
-poses instead (see ``costmap``), so other robots remain obstacles.
+matches the distance to the disc within a margin. A sonar reports only its nearest echo, so a
+robot in a cone blinds the sensor to everything beyond it (a robot in a cell's centre blinds
+all four corner sensors of the cell). Such a reading says nothing new about the static world:
+the CCD does not apply it and holds that sensor's earlier evidence instead (``FuzzyMap.hold``),
+so a robot leaves no dark hole around itself. Robots enter each other's plans as obstacles
+through their poses (see ``costmap``), so other robots remain obstacles.
 """
 
 from __future__ import annotations
