@@ -123,7 +123,9 @@ class Bus:
             if result is None:
                 return
             payload, is_json = result
-            query.reply(query.key_expr, payload, encoding=JSON if is_json else OCTET_STREAM)
+            # reply on our own key, not the query's (possibly wildcard) one: replies to
+            # ``prefix/world/state/*`` from several nodes must stay distinct
+            query.reply(key, payload, encoding=JSON if is_json else OCTET_STREAM)
 
         q = self.session.declare_queryable(key, on_query)
         self._handles.append(q)
@@ -132,7 +134,9 @@ class Bus:
     def get(self, selector: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
         """Blocking query: the (key, payload) of each successful reply."""
         out = []
-        for reply in self.session.get(selector, timeout=timeout_s):
+        replies = self.session.get(selector, timeout=timeout_s,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
+        for reply in replies:
             if reply.ok is not None:
                 out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
         return out

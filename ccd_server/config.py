@@ -23,9 +23,10 @@ from .errors import ConfigError
 
 
 class _Model(BaseModel):
-    """Strict base: unknown keys are errors (a typo must not be silently ignored)."""
+    """Strict base: unknown keys are errors (a typo must not be silently ignored), and so are
+    NaN and infinite numbers."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------------------------

@@ -212,9 +212,8 @@ class Navigator:
         pc = self.cfg.planner
         refresh_s = self.cfg.robot.stale_plan_s / 3.0
         for tr in self.robots.values():
-            if tr.planner is None or tr.pose is None:
-                continue
-            if tr.dirty and now - tr.last_plan_t >= pc.replan_min_interval_s:
+            if (tr.planner is not None and tr.pose is not None and tr.dirty
+                    and now - tr.last_plan_t >= pc.replan_min_interval_s):
                 msg = self._replan(tr, now, map_version)
                 if msg is not None:
                     out.append((tr.robot_id, msg))

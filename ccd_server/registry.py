@@ -189,7 +189,9 @@ class SensorRegistry:
                             | (rng > self.sensors.max_range_m[safe_idx] + RANGE_TOLERANCE_M))
         reject(bad_range, REASON_OUT_OF_RANGE)
 
-        # sequence numbers, per sensor, in batch order
+        # sequence numbers, per sensor, in batch order: a reading is new only if its seq is
+        # above every seq accepted before it (stored or earlier in this batch); gaps between
+        # consecutive accepted seqs are readings lost in transit
         lost = 0
         cand = np.flatnonzero(ok)
         if cand.size:
@@ -198,19 +200,22 @@ class SensorRegistry:
             s_seq = seq[order]
             first = np.ones(order.size, dtype=bool)
             first[1:] = s_idx[1:] != s_idx[:-1]
-            prev = np.empty(order.size, dtype=np.int64)
-            prev[first] = self._last_seq[s_idx[first]]
-            prev[~first] = s_seq[:-1][~first[1:]]
-            stale = s_seq <= prev
-            # a stale reading must not advance the running "previous": recompute is rare, so
-            # handle it simply by treating stale entries as rejected and not as gap anchors.
-            gaps = np.where(~stale & (prev >= 0), s_seq - prev - 1, 0)
+            group = np.cumsum(first) - 1
+            # running max of (stored last seq, earlier seqs of the group), via an offset per
+            # group so one maximum.accumulate serves all groups (seqs are below 2**32)
+            base = self._last_seq[s_idx[first]]  # -1 where none
+            offset = group.astype(np.int64) << 34
+            with_prev = np.empty(order.size, dtype=np.int64)
+            with_prev[first] = base
+            with_prev[~first] = s_seq[np.flatnonzero(~first) - 1]
+            running = np.maximum.accumulate(np.maximum(with_prev, base[group]) + 1 + offset) - offset - 1
+            stale = s_seq <= running
+            gaps = np.where(~stale & (running >= 0), s_seq - running - 1, 0)
             lost = int(gaps.sum())
             reject_mask = np.zeros(n, dtype=bool)
             reject_mask[order[stale]] = True
             reject(reject_mask, REASON_STALE_SEQ)
-            last = np.ones(order.size, dtype=bool)
-            last[:-1] = s_idx[:-1] != s_idx[1:]
-            np.maximum.at(self._last_seq, s_idx[last], s_seq[last])
+            newest = np.where(stale, -1, s_seq)
+            np.maximum.at(self._last_seq, s_idx, newest)
         keep = np.flatnonzero(ok)
         return ValidatedBatch(idx[keep], rng[keep], stamp[keep], rejected, lost)

@@ -30,21 +30,33 @@ class LocalNavigator:
         self.edge_pts = cfg.robot.radius_m / grid.resolution_m
         self.sense_pts = cfg.robot.local_sensing_range_m / grid.resolution_m
         self.weight = np.ones(grid.shape)
+        rows, cols = grid.shape
+        self._ii, self._jj = np.mgrid[0:rows, 0:cols]
         self.lethal = self._lethal()
         self.planner = IncrementalPlanner(self.weight, self.lethal, xy_to_rc(grid, *goal_xy),
                                           resolution_m=grid.resolution_m)
-        rows, cols = grid.shape
-        self._ii, self._jj = np.mgrid[0:rows, 0:cols]
         self.plan: Plan | NoPath | None = None
         self.replans = 0
 
-    def _lethal(self) -> np.ndarray:
+    def _lethal(self, start_rc: tuple[int, int] | None = None) -> np.ndarray:
+        """Inflated knowledge; near ``start_rc`` (within the clearance) only the robot's own
+        radius counts, so a robot that finds itself inside the clearance band can back out."""
         lethal = dilate_disc(self.known, self.radius_pts)
+        if start_rc is not None:
+            tight = dilate_disc(self.known, self.edge_pts)
+            near = ((self._ii - start_rc[0]) ** 2 + (self._jj - start_rc[1]) ** 2) <= self.radius_pts ** 2
+            lethal[near] = tight[near]
         edge = int(np.ceil(self.edge_pts))  # the footprint must stay inside the area
         if edge:
             lethal[:edge, :] = lethal[-edge:, :] = True
             lethal[:, :edge] = lethal[:, -edge:] = True
         return lethal
+
+    def _set_lethal(self, new_lethal: np.ndarray) -> None:
+        changed = np.flatnonzero((new_lethal != self.lethal).reshape(-1))
+        self.lethal = new_lethal
+        if changed.size:
+            self.planner.update(changed, self.weight, self.lethal)
 
     def sense(self, x: float, y: float, truth: np.ndarray) -> bool:
         """See the obstacles of ``truth`` (uint8 raster) near (x, y); True if knowledge grew."""
@@ -57,19 +69,13 @@ class LocalNavigator:
         if not seen.any():
             return False
         self.known[r0:r1, c0:c1] |= seen
-        new_lethal = self._lethal()
-        changed = np.flatnonzero((new_lethal != self.lethal).reshape(-1))
-        self.lethal = new_lethal
-        self.planner.update(changed, self.weight, self.lethal)
+        self._set_lethal(self._lethal())
         return True
 
     def replan(self, x: float, y: float) -> list[tuple[float, float]]:
         """A fresh plan from (x, y); [] when the robot knows no way to its goal."""
         start = xy_to_rc(self.grid, x, y)
-        lethal_start = self.lethal[start]
-        if lethal_start:  # standing in its own inflated knowledge: clear the start point
-            self.lethal[start] = False
-            self.planner.update(np.array([start[0] * self.grid.shape[1] + start[1]]), self.weight, self.lethal)
+        self._set_lethal(self._lethal(start))
         self.plan = self.planner.plan(start)
         self.replans += 1
         if not isinstance(self.plan, Plan):

@@ -18,6 +18,7 @@ import argparse
 import json
 import logging
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -35,7 +36,7 @@ from ccd_server.cli_common import (
 from ccd_server.config import ScenarioConfig, dump_config
 from ccd_server.errors import ConfigError, MessageError
 from ccd_server.geometry import scenario_sensors
-from ccd_server.protocol import Keys, WorldCommand, WorldState
+from ccd_server.protocol import NODE_ID_PATTERN, CcdStatus, Keys, WorldCommand, WorldState
 
 log = logging.getLogger("sensor_nodes")
 
@@ -115,6 +116,10 @@ def cmd_run(args) -> int:
     if args.nodes < 1:
         raise ConfigError("--nodes must be >= 1")
     if args.node_index is not None:
+        if not 0 <= args.node_index < args.nodes:
+            raise ConfigError(f"--node-index {args.node_index} is not in 0..{args.nodes - 1}")
+        if args.node_id is not None and not re.match(NODE_ID_PATTERN, args.node_id):
+            raise ConfigError(f"--node-id {args.node_id!r} must match {NODE_ID_PATTERN}")
         return _run_one(cfg, args)
     if args.listen:
         raise ConfigError("--listen needs --node-index (each child would need its own endpoint)")
@@ -160,6 +165,35 @@ def _query_states(bus, keys: Keys, timeout_s: float) -> list[WorldState]:
     return states
 
 
+def _expected_nodes(bus, keys: Keys) -> int | None:
+    """How many nodes the CCD sees alive (None when no CCD answers)."""
+    for _key, payload in bus.get(keys.ccd_status, timeout_s=1.0):
+        try:
+            return CcdStatus.from_bytes(payload).nodes_alive
+        except MessageError:
+            return None
+    return None
+
+
+def _wait_for_nodes(bus, keys: Keys, deadline: float) -> list[WorldState]:
+    """World states of every node: as many as the CCD sees alive, or (no CCD) as many as two
+    queries in a row agree on. Gossip needs a moment to link this session to every node, and
+    a command published before that would miss the nodes not linked yet."""
+    expected = None
+    states: list[WorldState] = []
+    previous = -1
+    while time.time() < deadline:
+        if expected is None:
+            expected = _expected_nodes(bus, keys)
+        states = _query_states(bus, keys, timeout_s=1.0)
+        n = len(states)
+        if n and (n >= expected if expected else n == previous):
+            return states
+        previous = n
+        time.sleep(0.2)
+    return states
+
+
 def cmd_world(args) -> int:
     from ccd_server.bus import Bus
 
@@ -177,12 +211,7 @@ def cmd_world(args) -> int:
     listen, connect = network_overrides(cfg, args)
     with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
         deadline = time.time() + args.timeout
-        states: list[WorldState] = []
-        while time.time() < deadline:  # wait until the nodes answer (routes are up)
-            states = _query_states(bus, keys, timeout_s=min(1.0, args.timeout))
-            if states:
-                break
-            time.sleep(0.1)
+        states = _wait_for_nodes(bus, keys, deadline)
         if not states:
             print(f"error: no sensor node answered within {args.timeout} s", file=sys.stderr)
             return 1

@@ -1,0 +1,181 @@
+"""The three CLIs: a bad scenario, override or option prints one ``error: ...`` line and exits 2.
+
+Each ``cli.main`` runs in-process; ``Bus.open`` is replaced by a tripwire, so a test fails if an
+error case would open a Zenoh session before reporting the problem.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from ccd_server import cli as ccd_cli
+from ccd_server.bus import Bus
+from robot_client import cli as robot_cli
+from sensor_nodes import cli as nodes_cli
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = str(ROOT / "configs" / "paper_static.toml")  # 20 x 20 cells, robot.start_cell = 1, no goal_cell
+
+
+@pytest.fixture(autouse=True)
+def no_zenoh(monkeypatch):
+    def tripwire(*args, **kwargs):
+        raise AssertionError("an error case opened a Zenoh session")
+
+    monkeypatch.setattr(Bus, "open", staticmethod(tripwire))
+    for mod in (ccd_cli, nodes_cli, robot_cli):  # keep the root logger of the test run untouched
+        monkeypatch.setattr(mod, "setup_logging", lambda level="INFO": None)
+
+
+@pytest.fixture
+def bad_toml(tmp_path) -> str:
+    p = tmp_path / "broken.toml"
+    p.write_text("[area\nwidth_m = 1\n", encoding="utf-8")
+    return str(p)
+
+
+def run_main(main, argv, capsys) -> str:
+    """Run a CLI main, expect exit status 2, return its single stderr line."""
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith("error: ")
+    return err[0]
+
+
+# ---- ccd-server build-map ------------------------------------------------------------------------------------
+
+
+def build_map(*extra, out="/tmp/never-written.npz"):
+    return ["build-map", "--rounds", "1", "--out", out, *extra]
+
+
+@pytest.mark.parametrize("extra,words", [
+    (["--config", "/nonexistent/scenario.toml"], ["/nonexistent/scenario.toml", "no such file"]),
+    (["--config", CONFIG, "--set", "robot.radius_m"], ["robot.radius_m", "section.field=value"]),
+    (["--config", CONFIG, "--set", "robot.radius_m=-0.1"], ["robot.radius_m", "greater than 0"]),
+    (["--config", CONFIG, "--set", "robot.goal_cell=401"], ["robot.goal_cell=401", "400 cells"]),
+    (["--config", CONFIG, "--set", "aggregation.unoin=max"], ["aggregation.unoin"]),
+    ([], ["--config FILE is required"]),
+])
+def test_build_map_bad_config(extra, words, capsys):
+    line = run_main(ccd_cli.main, build_map(*extra), capsys)
+    for w in words:
+        assert w in line
+
+
+def test_build_map_bad_toml(bad_toml, capsys):
+    line = run_main(ccd_cli.main, build_map("--config", bad_toml), capsys)
+    assert bad_toml in line and "invalid TOML" in line
+
+
+def test_build_map_bad_options(tmp_path, capsys):
+    line = run_main(ccd_cli.main, ["build-map", "--config", CONFIG, "--rounds", "0", "--out", "x.npz"], capsys)
+    assert "--rounds" in line
+    missing = tmp_path / "no" / "such" / "map.npz"
+    line = run_main(ccd_cli.main, build_map("--config", CONFIG, out=str(missing)), capsys)
+    assert "--out" in line and str(missing.parent) in line
+    assert not missing.parent.exists()
+
+
+def test_ccd_run_bad_config(bad_toml, capsys):
+    line = run_main(ccd_cli.main, ["run", "--config", bad_toml], capsys)
+    assert "invalid TOML" in line
+
+
+# ---- sensor-nodes run ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("extra,words", [
+    (["--config", "/nonexistent/scenario.toml"], ["no such file"]),
+    (["--config", CONFIG, "--set", "=3"], ["names no field"]),
+    (["--config", CONFIG, "--set", "nodes.rate_hz=5000"], ["nodes.rate_hz"]),
+    (["--config", CONFIG, "--nodes", "0"], ["--nodes must be >= 1"]),
+    (["--config", CONFIG, "--listen", "tcp/127.0.0.1:0"], ["--listen needs --node-index"]),
+])
+def test_sensor_nodes_run_errors(extra, words, capsys):
+    line = run_main(nodes_cli.main, ["run", *extra], capsys)
+    for w in words:
+        assert w in line
+
+
+def test_sensor_nodes_node_index_out_of_range(capsys):
+    line = run_main(nodes_cli.main, ["run", "--config", CONFIG, "--nodes", "2", "--node-index", "5"], capsys)
+    assert "--node-index" in line
+
+
+def test_sensor_nodes_bad_node_id(capsys):
+    line = run_main(nodes_cli.main, ["run", "--config", CONFIG, "--nodes", "2", "--node-index", "0",
+                                     "--node-id", "a/b"], capsys)
+    assert "--node-id" in line
+
+
+def test_sensor_nodes_bad_toml(bad_toml, capsys):
+    assert "invalid TOML" in run_main(nodes_cli.main, ["run", "--config", bad_toml], capsys)
+
+
+def test_sensor_nodes_world_add_bad_shape(capsys):
+    line = run_main(nodes_cli.main, ["world", "add", "box", "--rect", "0,0,1"], capsys)
+    assert "--rect" in line and "expected 4 numbers" in line
+
+
+# ---- robot-client run ------------------------------------------------------------------------------------------
+
+
+def robot(*extra):
+    return ["run", "--config", CONFIG, "--robot-id", "r1", *extra]
+
+
+@pytest.mark.parametrize("goal,words", [
+    ("abc", ["--goal", "'abc'", "neither a cell ID nor x,y"]),
+    ("401", ["--goal cell 401", "1..400"]),
+    ("0", ["--goal cell 0"]),
+    ("9,9", ["--goal", "outside", "5.0 x 5.0"]),
+    ("1,2,3", ["--goal", "neither"]),
+])
+def test_robot_client_bad_goal(goal, words, capsys):
+    line = run_main(robot_cli.main, robot("--goal", goal), capsys)
+    for w in words:
+        assert w in line
+
+
+def test_robot_client_bad_start(capsys):
+    assert "--start" in run_main(robot_cli.main, robot("--goal", "400", "--start", "x,1"), capsys)
+
+
+def test_robot_client_goal_required(capsys):
+    assert "--goal is required" in run_main(robot_cli.main, robot(), capsys)
+
+
+def test_robot_client_bad_config_and_override(bad_toml, capsys):
+    line = run_main(robot_cli.main, ["run", "--config", bad_toml, "--robot-id", "r1", "--goal", "2"], capsys)
+    assert "invalid TOML" in line
+    line = run_main(robot_cli.main, robot("--goal", "2", "--set", "robot.max_speed_mps=fast"), capsys)
+    assert "robot.max_speed_mps" in line
+    line = run_main(robot_cli.main, robot("--goal", "2", "--set", "area.resolution_m=0.03"), capsys)
+    assert "resolution_m=0.03 does not divide" in line
+
+
+def test_robot_client_bad_robot_id(capsys):
+    assert "--robot-id" in run_main(robot_cli.main, ["run", "--config", CONFIG, "--robot-id", "a/b",
+                                                     "--goal", "2"], capsys)
+
+
+# ---- the real entry point ---------------------------------------------------------------------------------------
+
+
+def test_entry_point_prints_no_traceback(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "robot_client.cli", "run", "--config", CONFIG, "--robot-id", "r1", "--goal", "9,9"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == ["error: --goal (9.0, 9.0) is outside the 5.0 x 5.0 m area"]
+    assert proc.stdout == ""

@@ -1,0 +1,288 @@
+"""Navigator on hand-made S/U rasters: goals, replanning reasons, keep-alives, robots as obstacles."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ccd_server.config import config_from_dict
+from ccd_server.geometry import Grid
+from ccd_server.navigation import NO_PATH_COST, Navigator, path_cost
+from ccd_server.protocol import Goal, Pose
+from ccd_server.regions import DirtyRegion
+
+# 1.5 m x 1.0 m: 6 x 4 cells (24), raster 40 rows x 60 cols of 2.5 cm; robot radius 0.08 m
+CFG = config_from_dict({"area": {"width_m": 1.5, "height_m": 1.0}})
+GRID = Grid.from_config(CFG.area)
+RES = GRID.resolution_m
+RADIUS = CFG.robot.radius_m
+REFRESH_S = CFG.robot.stale_plan_s / 3.0
+STEP_S = CFG.planner.replan_min_interval_s
+START = (0.2, 0.5)  # left, mid-height
+GOAL = (1.3, 0.5)   # right, mid-height
+X, Y = GRID.world_points()
+
+
+def free_map() -> tuple[np.ndarray, np.ndarray]:
+    return np.ones(GRID.shape), np.zeros(GRID.shape)
+
+
+def box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+    """Raster points whose centres lie in the world rectangle (metres)."""
+    return (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
+
+
+def navigator(S=None, U=None, pose=START) -> Navigator:
+    nav = Navigator(CFG, GRID)
+    s0, u0 = free_map()
+    nav.map_changed(DirtyRegion.full(GRID.shape), s0 if S is None else S, u0 if U is None else U)
+    if pose is not None:
+        nav.set_pose("a", Pose(x=pose[0], y=pose[1], stamp=0.0))
+    return nav
+
+
+def change_map(nav: Navigator, S: np.ndarray, U: np.ndarray) -> None:
+    """Feed the bounding box of what differs from the navigator's current map."""
+    diff = np.argwhere((S != nav.S) | (U != nav.U))
+    if diff.size == 0:
+        region = DirtyRegion(0, GRID.shape[0], 0, GRID.shape[1])
+    else:
+        region = DirtyRegion(int(diff[:, 0].min()), int(diff[:, 0].max()) + 1,
+                             int(diff[:, 1].min()), int(diff[:, 1].max()) + 1)
+    nav.map_changed(region, S[region.slices].copy(), U[region.slices].copy())
+
+
+def only(msgs, robot="a"):
+    assert [rid for rid, _ in msgs] == [robot], msgs
+    return msgs[0][1]
+
+
+def path_xy(nav: Navigator, robot="a") -> np.ndarray:
+    p = nav.robots[robot].plan.path_rc
+    x, y = GRID.point_xy(p[:, 0], p[:, 1])
+    return np.stack([x, y], axis=1)
+
+
+def clearance(nav: Navigator, bad: np.ndarray, robot="a") -> float:
+    """Smallest distance (metres) from the planned raster path to a point of ``bad``."""
+    pts = path_xy(nav, robot)
+    return float(np.min(np.hypot(pts[:, None, 0] - X[bad][None, :], pts[:, None, 1] - Y[bad][None, :])))
+
+
+# ---- goals ----------------------------------------------------------------------------------------------
+
+
+def test_first_plan_is_new_goal_from_the_robot_to_the_goal():
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    msg = only(nav.due(10.0, 7))
+    assert msg.reason == "new_goal" and msg.map_version == 7 and msg.stamp == 10.0
+    assert msg.waypoints[0] == pytest.approx(START) and msg.waypoints[-1] == pytest.approx(GOAL)
+    # a free map: straight across, 1.1 m at weight 1
+    assert len(msg.waypoints) == 2 and msg.cost == pytest.approx(GOAL[0] - START[0], abs=2 * RES)
+
+
+def test_goal_as_a_cell_ends_at_its_centre():
+    nav = navigator()
+    nav.set_goal("a", Goal(cell=12))  # 6 columns: cell 12 is the second row's last cell
+    msg = only(nav.due(1.0, 1))
+    assert msg.reason == "new_goal"
+    assert GRID.cell_center(12) == pytest.approx((1.375, 0.625))
+    assert msg.waypoints[-1] == pytest.approx((1.375, 0.625))
+
+
+@pytest.mark.parametrize("goal", [Goal(cell=25), Goal(x=1.6, y=0.5), Goal(x=0.5, y=-0.1)])
+def test_goal_off_the_map_raises(goal):
+    nav = navigator()
+    with pytest.raises(ValueError):
+        nav.set_goal("a", goal)
+
+
+def test_no_plan_without_a_pose():
+    nav = navigator(pose=None)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    assert nav.due(1.0, 1) == []
+    nav.set_pose("a", Pose(x=START[0], y=START[1], stamp=0.0))
+    assert only(nav.due(1.1, 1)).reason == "new_goal"
+
+
+def test_refuse_goal():
+    nav = navigator()
+    msg = nav.refuse_goal("a", "goal outside the area", 3.0, 4)
+    assert msg.reason == "no_path" and msg.waypoints == [] and msg.cost == NO_PATH_COST
+    assert msg.detail == "goal outside the area" and msg.map_version == 4
+    # the refusal is kept alive like any plan, so the robot stays stopped rather than stale
+    (rid, again), = nav.due(3.0 + 2 * REFRESH_S, 4)
+    assert rid == "a" and again.plan_id == msg.plan_id and again.reason == "refresh"
+    assert again.waypoints == [] and again.detail == "goal outside the area"
+
+
+# ---- replanning ---------------------------------------------------------------------------------------------
+
+
+def test_blocking_the_path_gives_a_map_changed_plan_around_the_block():
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    first = only(nav.due(1.0, 1))
+    S, U = free_map()
+    wall = box(0.72, 0.0, 0.78, 0.8)  # a wall across the straight line, open at the top
+    S[wall] = 0.0
+    change_map(nav, S, U)
+    msg = only(nav.due(1.0 + STEP_S, 2))
+    assert msg.reason == "map_changed" and msg.plan_id > first.plan_id and msg.map_version == 2
+    assert msg.waypoints[0] == pytest.approx(START) and msg.waypoints[-1] == pytest.approx(GOAL)
+    assert msg.cost > first.cost
+    assert clearance(nav, wall) > RADIUS  # the footprint never touches the wall
+    assert max(y for _x, y in msg.waypoints) > 0.8  # over the top of it
+
+
+def test_unchanged_map_gives_only_refresh_keep_alives():
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    first = only(nav.due(1.0, 1))
+    S, U = free_map()
+    change_map(nav, S, U)  # the same map again
+    U2 = U.copy()
+    U2[10:30, 10:50] = 0.2 * CFG.planner.cost_step  # noise below the cost quantum
+    change_map(nav, S, U2)
+    assert nav.due(1.0 + STEP_S, 2) == []
+    assert nav.due(1.0 + REFRESH_S - 0.01, 2) == []
+    t1 = 1.0 + REFRESH_S + 1e-9
+    keep = only(nav.due(t1, 2))
+    assert keep.reason == "refresh" and keep.plan_id == first.plan_id
+    assert keep.waypoints == first.waypoints and keep.stamp == t1
+    assert nav.due(t1 + 0.01, 2) == []
+    assert only(nav.due(t1 + REFRESH_S + 1e-9, 2)).plan_id == first.plan_id
+
+
+def test_a_cheaper_way_opening_elsewhere_gives_cheaper_path():
+    S, U = free_map()
+    S[box(0.72, 0.0, 0.78, 0.8)] = 0.0  # wall open at the top: a detour
+    nav = navigator(S, U)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    detour = only(nav.due(1.0, 1))
+    S2 = S.copy()
+    S2[box(0.72, 0.3, 0.78, 0.55)] = 1.0  # a gap far below the current path opens
+    change_map(nav, S2, U)
+    msg = only(nav.due(1.0 + STEP_S, 2))
+    assert msg.reason == "cheaper_path" and msg.cost < detour.cost * 0.9
+    assert max(y for _x, y in msg.waypoints) < 0.7  # through the new gap
+
+
+def test_unreachable_goal_gives_no_path_then_a_plan_when_it_opens():
+    S, U = free_map()
+    ring = box(1.1, 0.3, 1.5, 0.7) & ~box(1.18, 0.38, 1.42, 0.62)  # a closed room around the goal
+    S[ring] = 0.0
+    nav = navigator(S, U)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    msg = only(nav.due(1.0, 1))
+    assert msg.reason == "no_path" and msg.waypoints == [] and msg.cost == NO_PATH_COST
+    assert msg.detail == "unreachable"
+    keep = only(nav.due(1.0 + REFRESH_S + 1e-9, 1))  # the no_path plan is kept alive too
+    assert keep.plan_id == msg.plan_id and keep.waypoints == []
+    S2 = S.copy()
+    S2[box(1.05, 0.4, 1.2, 0.6)] = 1.0  # a door in the room's left wall
+    change_map(nav, S2, U)
+    again = only(nav.due(2.0, 2))
+    assert again.reason == "map_changed" and again.waypoints[-1] == pytest.approx(GOAL)
+    assert clearance(nav, S2 < CFG.planner.safe_threshold) > RADIUS
+
+
+# ---- robots ---------------------------------------------------------------------------------------------------
+
+
+def test_another_robot_on_the_path_is_avoided():
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    first = only(nav.due(1.0, 1))
+    other = (0.75, 0.5)  # right on the straight line
+    nav.set_pose("b", Pose(x=other[0], y=other[1], stamp=1.0))
+    msg = only(nav.due(1.0 + STEP_S, 1))
+    assert msg.reason == "map_changed" and msg.cost > first.cost
+    pts = path_xy(nav)
+    assert np.hypot(pts[:, 0] - other[0], pts[:, 1] - other[1]).min() > 2 * RADIUS - 1e-9
+    discs = nav.robot_discs()
+    np.testing.assert_allclose(discs, [[START[0], START[1], RADIUS], [other[0], other[1], RADIUS]])
+
+
+def test_a_robot_known_before_the_goal_is_avoided_from_the_first_plan():
+    nav = navigator()
+    nav.set_pose("b", Pose(x=0.75, y=0.5, stamp=0.0))
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    msg = only(nav.due(1.0, 1))
+    assert msg.reason == "new_goal" and len(msg.waypoints) > 2
+    pts = path_xy(nav)
+    assert np.hypot(pts[:, 0] - 0.75, pts[:, 1] - 0.5).min() > 2 * RADIUS - 1e-9
+
+
+def test_own_dark_footprint_does_not_block_the_robot():
+    # the sensors cannot see under the robot: S = 0 on its body (radius + own_body_margin_m)
+    S, U = free_map()
+    body = RADIUS + CFG.planner.own_body_margin_m
+    S[np.hypot(X - START[0], Y - START[1]) <= body - 0.5 * RES] = 0.0
+    U[S == 0.0] = 1.0
+    nav = navigator(S, U)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    msg = only(nav.due(1.0, 1))
+    assert msg.reason == "new_goal" and msg.waypoints[-1] == pytest.approx(GOAL)
+
+
+def test_darkness_beyond_the_own_body_does_box_the_robot_in():
+    # the same, but dark twice as far out as the body: that is not the robot, it is unknown
+    S, U = free_map()
+    body = RADIUS + CFG.planner.own_body_margin_m
+    S[np.hypot(X - START[0], Y - START[1]) <= 2 * body] = 0.0
+    nav = navigator(S, U)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    msg = only(nav.due(1.0, 1))
+    assert msg.reason == "no_path" and msg.waypoints == []
+
+
+def test_two_robots_get_their_own_plans():
+    nav = navigator()
+    nav.set_pose("b", Pose(x=0.2, y=0.15, stamp=0.0))
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    nav.set_goal("b", Goal(x=1.3, y=0.15))
+    msgs = dict(nav.due(1.0, 1))
+    assert set(msgs) == {"a", "b"}
+    assert msgs["a"].waypoints[-1] == pytest.approx(GOAL) and msgs["b"].waypoints[-1] == pytest.approx((1.3, 0.15))
+
+
+# ---- path_cost ----------------------------------------------------------------------------------------------
+
+
+def test_path_cost():
+    w = np.ones((3, 3))
+    w[0, 1] = 3.0
+    lethal = np.zeros((3, 3), dtype=bool)
+    # (0,0) -> (0,1) orthogonal, then (0,1) -> (1,2) diagonal; res 0.5 m
+    p = np.array([[0, 0], [0, 1], [1, 2]])
+    assert path_cost(p, w, lethal, 0.5) == pytest.approx(0.5 * (1 + 3) / 2 + 0.5 * np.sqrt(2) * (3 + 1) / 2)
+    assert path_cost(p[:1], w, lethal, 0.5) == 0.0
+    assert path_cost(np.zeros((0, 2), int), w, lethal, 0.5) == 0.0
+    lethal[1, 2] = True
+    assert path_cost(p, w, lethal, 0.5) == float("inf")
+
+
+def test_walling_in_the_goal_under_a_plan_gives_no_path():
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    only(nav.due(1.0, 1))
+    S, U = free_map()
+    S[box(1.1, 0.3, 1.5, 0.7) & ~box(1.18, 0.38, 1.42, 0.62)] = 0.0
+    change_map(nav, S, U)
+    msg = only(nav.due(1.0 + STEP_S, 2))
+    assert msg.reason == "no_path" and msg.waypoints == [] and msg.detail == "unreachable"
+    assert nav.due(1.0 + 2 * STEP_S, 2) == []  # no repeat of the same no_path before the keep-alive
+
+
+def test_a_robot_parked_on_the_goal_gives_no_path():
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    only(nav.due(1.0, 1))
+    nav.set_pose("b", Pose(x=GOAL[0], y=GOAL[1], stamp=1.0))
+    msg = only(nav.due(1.0 + STEP_S, 1))
+    assert msg.reason == "no_path" and msg.detail == "goal_lethal"
+    nav.set_pose("b", Pose(x=GOAL[0], y=0.1, stamp=1.1))  # it drives off, out of the way
+    msg = only(nav.due(1.0 + 2 * STEP_S, 1))
+    assert msg.reason == "map_changed" and msg.waypoints[-1] == pytest.approx(GOAL)

@@ -1,0 +1,75 @@
+"""Robot-explained readings: an echo a known robot disc in the cone accounts for."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ccd_server.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
+from ccd_server.geometry import Grid, build_sensor_array
+from ccd_server.robot_filter import robot_explained
+
+GRID = Grid.from_config(AreaConfig(width_m=1.0, height_m=1.0))
+MODEL = SensorModelConfig()  # 90 deg cone, 0.3 m range
+MARGIN = 0.03
+# sensor 0 at the centre facing +x (right); sensor 1 at the left wall facing +y (up)
+SENSORS = build_sensor_array(GRID, SensorLayoutConfig(kind="explicit", sensors=[
+    SensorPlacement(id=0, x_m=0.5, y_m=0.5, heading_rad=0.0),
+    SensorPlacement(id=1, x_m=0.0, y_m=0.5, heading_rad=np.pi / 2),
+]), MODEL)
+ROBOT = np.array([[0.65, 0.5, 0.05]])  # 0.15 m right of sensor 0: its near edge reads 0.10 m
+
+
+def explained(ranges, discs=ROBOT, index=None, margin=MARGIN):
+    r = np.asarray(ranges, dtype=float)
+    idx = np.zeros(r.size, dtype=np.int64) if index is None else np.asarray(index, dtype=np.int64)
+    return robot_explained(SENSORS, idx, r, np.asarray(discs, dtype=float), margin).tolist()
+
+
+def test_echo_at_the_robot_is_explained_within_the_margin():
+    #                 exact  +2 cm  -2 cm  +4 cm (beyond margin)
+    assert explained([0.10, 0.12, 0.08, 0.14]) == [True, True, True, False]
+
+
+def test_no_echo_is_never_explained():
+    assert explained([np.nan]) == [False]
+
+
+def test_echo_much_shorter_than_the_robot_is_an_obstacle_in_front():
+    assert explained([0.03, 0.05]) == [False, False]
+
+
+@pytest.mark.parametrize("disc", [
+    (0.5, 0.65, 0.05),   # straight above sensor 0: outside its 90 deg cone
+    (0.35, 0.5, 0.05),   # behind it
+    (0.95, 0.5, 0.05),   # in the cone, but 0.40 m away: beyond the 0.3 m range
+])
+def test_robot_outside_the_cone_or_range_explains_nothing(disc):
+    assert explained([0.10, 0.15, 0.40 - 0.05], discs=[disc]) == [False, False, False]
+
+
+def test_cone_edge():
+    # a disc whose centre direction is 40 deg off the heading (inside the 45 deg half-angle)
+    d = 0.2
+    cx, cy = 0.5 + d * np.cos(np.deg2rad(40)), 0.5 + d * np.sin(np.deg2rad(40))
+    assert explained([d - 0.03], discs=[(cx, cy, 0.03)]) == [True]
+    # the same disc at 60 deg, wholly outside the cone (its angular half-width is ~9 deg)
+    cx, cy = 0.5 + d * np.cos(np.deg2rad(60)), 0.5 + d * np.sin(np.deg2rad(60))
+    assert explained([d - 0.03], discs=[(cx, cy, 0.03)]) == [False]
+
+
+def test_several_sensors_and_robots():
+    # sensor 1 (left wall, facing up) sees a robot 0.2 m above it; sensor 0 sees ROBOT
+    discs = np.array([[0.65, 0.5, 0.05], [0.0, 0.75, 0.05]])
+    got = explained([0.10, 0.20, 0.10, 0.20, np.nan], discs=discs, index=[0, 1, 1, 0, 1])
+    assert got == [True, True, False, False, False]
+
+
+def test_no_robots_or_no_readings():
+    assert explained([0.1], discs=np.zeros((0, 3))) == [False]
+    out = robot_explained(SENSORS, np.zeros(0, np.int64), np.zeros(0), ROBOT, MARGIN)
+    assert out.shape == (0,) and out.dtype == bool
+
+
+def test_tiny_margin_needs_a_near_exact_match():
+    assert explained([0.10, 0.101], margin=1e-9) == [True, False]
