@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli_common import add_common_options, exit_on_config_error, load_scenario, network_overrides, setup_logging
+from .cli_common import add_common_options, load_scenario, network_overrides, run_cli
 from .errors import ConfigError
 
 log = logging.getLogger("ccd_server")
@@ -123,10 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    with exit_on_config_error():
-        return args.func(args)
+    return run_cli(build_parser(), argv)
 
 
 if __name__ == "__main__":

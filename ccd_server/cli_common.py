@@ -79,3 +79,11 @@ def exit_on_config_error():
         for line in str(err).splitlines():
             print(f"error: {line}", file=sys.stderr)
         sys.exit(EXIT_CONFIG_ERROR)
+
+
+def run_cli(parser: argparse.ArgumentParser, argv: list[str] | None) -> int:
+    """Parse, set up logging, run the chosen subcommand; configuration errors exit with 2."""
+    args = parser.parse_args(argv)
+    setup_logging(args.log_level)
+    with exit_on_config_error():
+        return args.func(args)

@@ -128,14 +128,19 @@ def _heap_less(heap, i, j):
 
 
 @njit(cache=True)
+def _heap_swap(heap, i, j):
+    for k in range(3):
+        t = heap[i, k]
+        heap[i, k] = heap[j, k]
+        heap[j, k] = t
+
+
+@njit(cache=True)
 def _sift_up(heap, i):
     while i > 0:
         p = (i - 1) >> 1
         if _heap_less(heap, i, p):
-            for k in range(3):
-                t = heap[i, k]
-                heap[i, k] = heap[p, k]
-                heap[p, k] = t
+            _heap_swap(heap, i, p)
             i = p
         else:
             break
@@ -151,10 +156,7 @@ def _sift_down(heap, i, size):
         if left + 1 < size and _heap_less(heap, left + 1, left):
             m = left + 1
         if _heap_less(heap, m, i):
-            for k in range(3):
-                t = heap[i, k]
-                heap[i, k] = heap[m, k]
-                heap[m, k] = t
+            _heap_swap(heap, i, m)
             i = m
         else:
             break

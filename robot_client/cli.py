@@ -20,11 +20,10 @@ from pathlib import Path
 
 from ccd_server.cli_common import (
     add_common_options,
-    exit_on_config_error,
     install_stop_signals,
     load_scenario,
     network_overrides,
-    setup_logging,
+    run_cli,
 )
 from ccd_server.errors import ConfigError
 from ccd_server.geometry import Grid
@@ -107,10 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    with exit_on_config_error():
-        return args.func(args)
+    return run_cli(build_parser(), argv)
 
 
 if __name__ == "__main__":

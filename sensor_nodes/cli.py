@@ -27,11 +27,10 @@ import time
 
 from ccd_server.cli_common import (
     add_common_options,
-    exit_on_config_error,
     install_stop_signals,
     load_scenario,
     network_overrides,
-    setup_logging,
+    run_cli,
 )
 from ccd_server.config import ScenarioConfig, dump_config
 from ccd_server.errors import ConfigError, MessageError
@@ -113,6 +112,8 @@ def _spawn_children(cfg: ScenarioConfig, args) -> int:
 
 def cmd_run(args) -> int:
     cfg = load_scenario(args)
+    if args.nodes is None:
+        args.nodes = cfg.nodes.count
     if args.nodes < 1:
         raise ConfigError("--nodes must be >= 1")
     if args.node_index is not None:
@@ -271,12 +272,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    setup_logging(args.log_level)
-    with exit_on_config_error():
-        if args.command == "run" and args.nodes is None:
-            args.nodes = load_scenario(args).nodes.count
-        return args.func(args)
+    return run_cli(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -17,8 +17,6 @@ from ccd_server.geometry import Grid, scenario_sensors
 from ccd_server.map_service import MapService
 from ccd_server.protocol import CcdStatus, Keys, encode_readings
 from sensor_nodes.node import SensorNode, node_share
-from sensor_nodes.sonar import SonarSimulator
-from sensor_nodes.world import World
 
 from conftest import wait_for
 
