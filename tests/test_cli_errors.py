@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from ccd_server import cli_common
+
 from ccd_server import cli as ccd_cli
 from ccd_server.bus import Bus
 from robot_client import cli as robot_cli
@@ -28,8 +30,8 @@ def no_zenoh(monkeypatch):
         raise AssertionError("an error case opened a Zenoh session")
 
     monkeypatch.setattr(Bus, "open", staticmethod(tripwire))
-    for mod in (ccd_cli, nodes_cli, robot_cli):  # keep the root logger of the test run untouched
-        monkeypatch.setattr(mod, "setup_logging", lambda level="INFO": None)
+    # keep the root logger of the test run untouched
+    monkeypatch.setattr(cli_common, "setup_logging", lambda level="INFO": None)
 
 
 @pytest.fixture
