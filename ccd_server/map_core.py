@@ -5,9 +5,9 @@ map, the log-odds baseline and the robot-echo filter. The asyncio/Zenoh service 
 payloads and publishes what it returns; tests drive it directly with bytes.
 
 Accounting invariant (checked by tests): every reading of every batch that reaches
-``on_batches`` ends in exactly one of ``applied``, ``filtered`` (applied, but explained by a
-robot: the sensor's earlier evidence is held instead), ``rejected`` (with a reason) or ``dropped`` (a batch the CCD
-had to shed under overload, counted from its header). Readings missing by sequence gaps were
+``on_batches`` ends in exactly one of ``applied``, ``filtered`` (explained by a robot: not
+applied, the sensor's earlier evidence is held instead), ``rejected`` (with a reason) or
+``dropped`` (a batch the CCD had to shed under overload, counted from its header). Readings missing by sequence gaps were
 never received; they are counted apart as ``lost``.
 """
 

@@ -244,9 +244,10 @@ class CcdStatus(Message):
     """Reply of ``{prefix}/ccd/status``.
 
     Accounting: ``readings_received = readings_applied + readings_filtered + readings_rejected
-    + readings_dropped`` (``readings_pending`` still queued at the moment of the query are
-    counted in received but not yet in the others). ``readings_filtered`` are applied readings
-    whose echo a known robot's footprint explains (MODEL.md: a robot must not block itself).
+    + readings_dropped``; ``readings_pending`` are queued in the CCD at the moment of the query
+    and not counted in any of those yet. ``readings_filtered`` are readings whose echo
+    a known robot's footprint explains: not applied, the sensor's earlier evidence is held
+    (a robot must not block itself).
     ``readings_lost`` never arrived: they are inferred from gaps in per-sensor sequence numbers.
     """
 
