@@ -90,8 +90,13 @@ def _spawn_children(cfg: ScenarioConfig, args) -> int:
     stop = threading.Event()
     install_stop_signals(stop)
     rc = 0
+    reported: set[int] = set()
     while not stop.is_set():
         codes = [p.poll() for p in procs]
+        for i, c in enumerate(codes):
+            if c not in (None, 0) and i not in reported:
+                log.warning("node process %d (node%d) exited with status %d", procs[i].pid, i, c)
+                reported.add(i)
         if all(c is not None for c in codes):
             rc = max(abs(c) for c in codes)
             break

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -98,6 +99,20 @@ def test_cli_processes_keep_a_live_map_and_world_commands_reach_it(tmp_path):
         listed = subprocess.run([sys.executable, "-m", "sensor_nodes.cli", "world", "list", "--connect", ep],
                                 cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert listed.returncode == 0 and "box1" in listed.stdout
+        # kill one node process outright: the CCD must see it gone within 2 s
+        children = subprocess.run(["pgrep", "-P", str(procs[1].pid)], capture_output=True, text=True).stdout.split()
+        assert len(children) == 2
+        os.kill(int(children[0]), signal.SIGKILL)
+        t_kill = time.monotonic()
+
+        def one_node_left():
+            raw = query(session, "wsn/ccd/status")
+            st = json.loads(raw) if raw else None
+            return st if st and st["nodes_alive"] == 1 else None
+
+        st = wait_for_sync(one_node_left, timeout_s=5, interval_s=0.05, what="the killed node declared dead")
+        assert time.monotonic() - t_kill <= 2.0
+        assert st["sensors_alive"] == 800
     finally:
         session.close()
         codes = stop(procs)
