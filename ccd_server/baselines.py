@@ -4,9 +4,7 @@
   and the same cone table as the fuzzy map. Each reading adds, at every point of its cone,
   ``log(p / (1 - p))`` (prior 0.5, so l0 = 0) with ``p = p_occupied`` in the echo band
   ``|rho - r| < delta_r``, ``p = p_free`` in front of it (``rho < r - delta_r``) and nothing
-  behind; a "no echo" reading (NaN) adds ``p_free`` up to the maximum range, and an echo at r
-  explained by a known robot (``-r``, as for the fuzzy map) adds ``p_free`` only in front of its
-  band. Log-odds are clamped
+  behind; a "no echo" reading (NaN) adds ``p_free`` up to the maximum range. Log-odds are clamped
   to ``+-logodds_clamp`` after each reading, so readings are applied strictly in the order given.
 - ``binary_occupancy``: the paper's Fig. 8 grid: a cell is fully occupied as soon as any of its
   points is probably occupied, however little of the cell the obstacle covers.
@@ -41,9 +39,6 @@ def _logodds_kernel(sensor_index, ranges, offsets, rho, points, max_range, dr, l
         echo = not math.isnan(r)
         if not echo:
             stop = max_range[s]
-        elif r < 0.0:  # explained echo: free in front of the band only
-            stop = -r - dr
-            echo = False
         else:
             stop = r + dr
         for k in range(offsets[s], offsets[s + 1]):
@@ -91,7 +86,7 @@ class LogOddsGrid:
         Parameters
         ----------
         sensor_index : (k,) int, positions into the SensorArray.
-        ranges : (k,) float, metres; NaN = no echo, ``-r`` = an echo at r explained by a robot.
+        ranges : (k,) float, metres; NaN = no echo.
         """
         idx = np.ascontiguousarray(sensor_index, dtype=np.int64).ravel()
         rng = np.ascontiguousarray(ranges, dtype=np.float64).ravel()

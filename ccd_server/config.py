@@ -115,9 +115,9 @@ class AggregationConfig(_Model):
 
     A sensor contributes at most its last ``window_readings`` readings, none older than
     ``window_s``. ``drop_on_jump_m``: when a sensor's new range differs from its previous one by
-    more than this, its older window is dropped at once (a new obstacle shows immediately);
-    "no echo" counts as the maximum range here, so an echo flickering at the edge of the range
-    is not a jump. ``None`` disables that.
+    more than this, or an echo appears or vanishes, its older window is dropped at once (a new
+    obstacle shows immediately); an echo within ``delta_r_m`` of the maximum range flickering
+    with "no echo" is noise, not a jump. ``None`` disables that.
     """
 
     union: Literal["dombi", "max", "algebraic_sum"] = "dombi"

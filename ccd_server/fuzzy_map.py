@@ -34,8 +34,9 @@ points in front of the echo band add a precomputed ``phi(k_E * weight)``. The ke
 compiled with numba; ``ReferenceFuzzyMap`` is the same map written per reading in float numpy,
 the yardstick the kernel is tested and benchmarked against.
 
-A range is NaN for "no echo" (free up to the maximum range, no occupied evidence) and ``-r`` for
-an echo at r that the caller explained by a known robot (free up to r, no occupied evidence).
+A range is NaN for "no echo" (free up to the maximum range, no occupied evidence). Readings
+a known robot explains never reach the map (``map_core`` holds the sensor's window instead,
+``hold``).
 Stamps of one sensor are assumed non-decreasing: a reading that arrives out of order leaves by
 age only once it has become the sensor's oldest.
 """
@@ -89,11 +90,9 @@ def _fixed(x, scale):
 
 @njit(cache=True)
 def _decode(r, max_range):
-    """A stored range as (distance, gives occupied evidence): NaN = no echo, negative = explained."""
+    """A stored range as (distance, gives occupied evidence): NaN = no echo."""
     if math.isnan(r):
         return max_range, False
-    if r < 0.0:
-        return -r, False
     return r, True
 
 
@@ -226,17 +225,20 @@ def _pop_oldest(s, union, st, cone, par):
 
 
 @njit(cache=True)
-def _jumped(last, r, jump, max_range):
-    """A change of range by more than ``jump`` ("no echo" counts as the maximum range, so an
-    echo flickering at the edge of the range is no jump), or between echo and explained echo."""
-    if (last < 0.0) != (r < 0.0):
-        return True
-    a = max_range if math.isnan(last) else abs(last)
-    b = max_range if math.isnan(r) else abs(r)
-    return abs(a - b) > jump
+def _jumped(last, r, jump, max_range, dr):
+    """A new obstacle or one gone: two echoes more than ``jump`` apart, or an echo appearing or
+    vanishing, unless that echo is within ``dr`` of the maximum range (an echo flickering at the
+    edge of the range is noise, not a change)."""
+    no_last, no_r = math.isnan(last), math.isnan(r)
+    if no_last and no_r:
+        return False
+    if no_last or no_r:
+        echo = last if no_r else r
+        return max_range - echo > dr
+    return abs(last - r) > jump
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # Zenoh's threads keep receiving meanwhile
 def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, acc):
     """Apply readings in order; returns how many readings entered or left windows."""
     ring_r, ring_t, head, fill = st[1], st[2], st[3], st[4]
@@ -250,11 +252,9 @@ def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, acc):
         while fill[s] > 0 and ring_t[s, head[s]] < t - window_s:
             _pop_oldest(s, union, st, cone, par)
             changes += 1
-        # a robot-explained echo (r < 0) never drops the window: the robot passing through a
-        # cone must not wipe the evidence behind it (it would box the robot in, MODEL.md)
-        if jump >= 0.0 and fill[s] > 0 and not r < 0.0:
+        if jump >= 0.0 and fill[s] > 0:
             last = ring_r[s, (head[s] + fill[s] - 1) % w_len]
-            if _jumped(last, r, jump, cone[5][s]):
+            if _jumped(last, r, jump, cone[5][s], par[2]):
                 while fill[s] > 0:
                     _pop_oldest(s, union, st, cone, par)
                     changes += 1
@@ -271,7 +271,7 @@ def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, acc):
     return changes
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)  # Zenoh's threads keep receiving meanwhile
 def _drop_kernel(sensor_index, cutoff, union, st, cone, par, acc):
     """Pop each listed sensor's readings stamped before ``cutoff`` (all of them for +inf)."""
     ring_t, head, fill = st[2], st[3], st[4]
@@ -423,8 +423,7 @@ class FuzzyMap(_MapViews):
         Parameters
         ----------
         sensor_index : (k,) int, positions into the SensorArray (not wire ids).
-        ranges : (k,) float, metres; NaN = no echo; ``-r`` = an echo at r explained by a known
-            robot (free space up to it, no occupied evidence).
+        ranges : (k,) float, metres; NaN = no echo.
         stamps : (k,) float, seconds.
 
         Returns
@@ -541,10 +540,10 @@ class ReferenceFuzzyMap(_MapViews):
     def _reading(self, s: int, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.cones
         sl = c.sensor_slice(s)
-        e, o = reading_memberships(c.rho[sl], c.theta_off[sl], abs(r), self.model,
+        e, o = reading_memberships(c.rho[sl], c.theta_off[sl], r, self.model,
                                    max_range_m=float(c.max_range_m[s]),
                                    half_aperture_rad=float(c.half_aperture_rad[s]))
-        return c.points[sl], e, (o if not r < 0 else np.zeros_like(o))
+        return c.points[sl], e, o
 
     def _add(self, s: int, r: float, sign: float) -> None:
         agg, c = self.aggregation, self.cones
@@ -595,12 +594,14 @@ class ReferenceFuzzyMap(_MapViews):
             win = self.windows[s]
             while win and win[0][1] < t - agg.window_s:
                 self._pop(s)
-            if win and agg.drop_on_jump_m is not None and not r < 0:  # see _apply_kernel
+            if win and agg.drop_on_jump_m is not None:  # the rule of _jumped, in plain Python
                 last = win[-1][0]
-                far = float(self.cones.max_range_m[s])
-                a = far if math.isnan(last) else abs(last)
-                b = far if math.isnan(r) else abs(r)
-                if (last < 0) != (r < 0) or abs(a - b) > agg.drop_on_jump_m:
+                if math.isnan(last) != math.isnan(r):
+                    echo = last if math.isnan(r) else r
+                    jumped = float(self.cones.max_range_m[s]) - echo > self.model.delta_r_m
+                else:
+                    jumped = not math.isnan(r) and abs(last - r) > agg.drop_on_jump_m
+                if jumped:
                     while win:
                         self._pop(s)
             if len(win) == agg.window_readings:

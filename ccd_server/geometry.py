@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -175,16 +176,19 @@ class SensorArray:
         return SensorArray(self.ids[idx], self.x_m[idx], self.y_m[idx], self.heading_rad[idx],
                            self.aperture_rad[idx], self.max_range_m[idx])
 
+    @functools.cached_property
+    def _sorted(self) -> tuple[np.ndarray, np.ndarray]:
+        order = np.argsort(self.ids, kind="stable")
+        return order, self.ids[order]
+
     def index_of(self, ids) -> np.ndarray:
         """Position of each id in this array, -1 where unknown. Vectorised (searchsorted)."""
         ids = np.asarray(ids, dtype=np.int64)
-        order = np.argsort(self.ids, kind="stable")
-        sorted_ids = self.ids[order]
-        pos = np.searchsorted(sorted_ids, ids)
-        pos = np.clip(pos, 0, max(len(sorted_ids) - 1, 0))
-        found = (len(sorted_ids) > 0) & (sorted_ids[pos] == ids) if len(sorted_ids) else np.zeros(ids.shape, bool)
-        out = np.where(found, order[pos] if len(order) else 0, -1)
-        return out.astype(np.int64)
+        if len(self.ids) == 0:
+            return np.full(ids.shape, -1, dtype=np.int64)
+        order, sorted_ids = self._sorted
+        pos = np.minimum(np.searchsorted(sorted_ids, ids), len(sorted_ids) - 1)
+        return np.where(sorted_ids[pos] == ids, order[pos], -1).astype(np.int64)
 
 
 _CORNERS = (  # (dx cells, dy from top in cells, heading) for k = 0..3

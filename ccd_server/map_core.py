@@ -88,20 +88,33 @@ class MapCore:
         return self.map.forget(idx) if idx.size else DirtyRegion.none()
 
     # ---- readings --------------------------------------------------------------------------------
-    def drop_batch(self, payload: bytes) -> None:
-        """Count a batch shed under overload (its readings are dropped, not silently lost)."""
-        n = peek_reading_count(payload)
+    def drop_batch(self, node_id: str, payload: bytes) -> None:
+        """Count a batch shed under overload (its readings are dropped, not silently lost).
+
+        Its sequence numbers still advance the registry, so the shed readings are not counted
+        a second time as lost in transit."""
         self.counters.batches += 1
-        if n is None:
+        try:
+            records = decode_readings(payload)
+        except MessageError:
             self.counters.batches_malformed += 1
-        else:
-            self.counters.received += n
-            self.counters.dropped += n
+            n = peek_reading_count(payload)
+            if n is not None:
+                self.counters.received += n
+                self.counters.reject({"malformed_batch": n})
+            return
+        self.counters.received += int(records.shape[0])
+        self.counters.dropped += int(records.shape[0])
+        self.registry.skip(node_id, records)
 
     def on_batches(self, batches: list[tuple[str, bytes]]) -> DirtyRegion:
-        """Decode, validate, filter and apply a burst of ``(node_id, payload)`` batches."""
+        """Decode, validate, filter and apply a burst of ``(node_id, payload)`` batches.
+
+        Validation runs once per node per burst (its batches concatenated in arrival order),
+        so a burst of many one-reading samples costs about what one batch costs."""
         parts_i, parts_r, parts_t = [], [], []
         c = self.counters
+        per_node: dict[str, list[np.ndarray]] = {}
         for node_id, payload in batches:
             c.batches += 1
             try:
@@ -115,6 +128,9 @@ class MapCore:
                 log.debug("malformed batch from %s: %s", node_id, err)
                 continue
             c.received += int(records.shape[0])
+            per_node.setdefault(node_id, []).append(records)
+        for node_id, chunks in per_node.items():
+            records = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
             v = self.registry.validate(node_id, records)
             c.reject(v.rejected)
             c.lost += v.lost

@@ -27,7 +27,8 @@ from .regions import DirtyRegion
 log = logging.getLogger("ccd_server.service")
 
 QUERY_REPLY_TIMEOUT_S = 5.0
-MAX_PENDING_BATCHES = 20_000
+MAX_PENDING_BATCHES = 200_000  # a hard bound on queued samples; readings are bounded by config
+MAX_READINGS_PER_STEP = 50_000  # readings applied per event-loop step
 
 
 class MapService:
@@ -45,6 +46,8 @@ class MapService:
         self._pending_update = DirtyRegion.none()
         self._tasks: list[asyncio.Task] = []
         self._update_pub = None
+        self._backlog: collections.deque = collections.deque()  # drained, not yet applied
+        self._backlog_scheduled = False
         self._queued_readings = 0  # readings pushed by the Zenoh thread
         self._taken_readings = 0   # readings the loop has processed
 
@@ -52,7 +55,7 @@ class MapService:
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._readings = AsyncInbox(self._loop, self._on_readings, max_items=MAX_PENDING_BATCHES,
-                                    on_overflow=self._shed.append)
+                                    on_overflow=self._overflow)
         self._control = AsyncInbox(self._loop, self._on_control)
         k = self.keys
         self._update_pub = self.bus.publisher(k.ccd_map_updates, json_payload=True)
@@ -84,17 +87,45 @@ class MapService:
                 inbox.close()
 
     def _on_readings_sample(self, key: str, payload: bytes) -> None:
-        """Zenoh thread: queue the batch (one subscriber, one thread: the counter is safe)."""
-        self._queued_readings += peek_reading_count(payload) or 0
-        self._readings.push((self.keys.last_segment(key), payload))
+        """Zenoh thread: queue the batch, or shed it when ``ccd.max_pending_readings`` are
+        already waiting (one subscriber, one thread: the counters are safe)."""
+        item = (self.keys.last_segment(key), payload)
+        n = peek_reading_count(payload) or 0
+        if self._queued_readings - self._taken_readings >= self.cfg.ccd.max_pending_readings:
+            self._shed.append(item)
+            return
+        self._queued_readings += n
+        self._readings.push(item)
+
+    def _overflow(self, item: tuple[str, bytes]) -> None:
+        self._queued_readings -= peek_reading_count(item[1]) or 0  # counted as shed, not queued
+        self._shed.append(item)
 
     # ---- loop-side handlers -------------------------------------------------------------------
     def _on_readings(self, items: list[tuple[str, bytes]]) -> None:
+        """A drained burst joins the loop-side backlog, which is applied in arrival order."""
+        self._backlog.extend(items)
+        if not self._backlog_scheduled:
+            self._apply_backlog()
+
+    def _apply_backlog(self) -> None:
+        """Apply at most ``MAX_READINGS_PER_STEP`` readings, then yield to the loop (queries,
+        expiry, navigation) and continue, so a large backlog never stalls the service."""
+        self._backlog_scheduled = False
         while self._shed:
-            self.core.drop_batch(self._shed.popleft()[1])
+            node_id, payload = self._shed.popleft()
+            self.core.drop_batch(node_id, payload)
+        head, n = [], 0
+        while self._backlog and n < MAX_READINGS_PER_STEP:
+            item = self._backlog.popleft()
+            head.append(item)
+            n += peek_reading_count(item[1]) or 0
         before = self.core.counters.received
-        dirty = self.core.on_batches(items)
+        dirty = self.core.on_batches(head)
         self._taken_readings += self.core.counters.received - before
+        if self._backlog:
+            self._backlog_scheduled = True
+            self._loop.call_soon(self._apply_backlog)
         self._changed(dirty)
 
     def _changed(self, dirty: DirtyRegion) -> None:
@@ -179,7 +210,7 @@ class MapService:
 
     # ---- queryable helpers (called on Zenoh threads) --------------------------------------------
     def _status_bytes(self) -> bytes:
-        pending = max(0, self._queued_readings - self._taken_readings - self.core.counters.dropped)
+        pending = max(0, self._queued_readings - self._taken_readings)
         return self.core.status(pending=pending, robots=self.robot_ids()).to_bytes()
 
     def _in_loop(self, fn: Callable[[], bytes]) -> bytes:

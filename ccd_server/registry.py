@@ -155,6 +155,15 @@ class SensorRegistry:
         return result
 
     # ---- readings -----------------------------------------------------------------------------
+    def skip(self, node_id: str, records: np.ndarray) -> None:
+        """Advance the sequence numbers of a batch the CCD shed without applying it."""
+        if node_id not in self._alive or records.shape[0] == 0:
+            return
+        idx = self.sensors.index_of(records["sensor_id"].astype(np.int64))
+        mine = (idx >= 0)
+        mine[mine] = self._owner[idx[mine]] == self._codes[node_id]
+        np.maximum.at(self._last_seq, idx[mine], records["seq"].astype(np.int64)[mine])
+
     def validate(self, node_id: str, records: np.ndarray) -> ValidatedBatch:
         """Split a decoded batch (``protocol.READING_DTYPE``) into accepted readings and counts."""
         n = int(records.shape[0])

@@ -57,14 +57,6 @@ def test_no_echo_is_free_up_to_max_range():
     assert g.logodds.max() == 0.0  # never any occupied evidence
 
 
-def test_explained_echo_is_free_in_front_only():
-    g, cones = one_sensor_grid()
-    g.apply([0], [-0.2])  # an echo at 0.2 m that a robot explains
-    rho = rho_raster(cones)
-    np.testing.assert_allclose(g.logodds[rho < 0.15], logit(0.35))
-    assert np.all(g.logodds[~(rho < 0.15)] == 0.0)
-
-
 def test_accumulates_and_clamps():
     g, cones = one_sensor_grid()
     g.apply([0, 0], [0.2, 0.2])

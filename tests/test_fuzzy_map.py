@@ -24,8 +24,7 @@ def make(union="dombi", lam=1.0, cls=FuzzyMap, **agg):
 
 
 def stream(rng, n, n_sensors=len(SENSORS), t0=0.0, rate=200.0):
-    """Readings around a per-sensor range with noise, some no-echo, some robot-explained (negative),
-    some jumps; stamps ascending."""
+    """Readings around a per-sensor range with noise, some no-echo, some jumps; stamps ascending."""
     base = rng.uniform(0.03, 0.33, n_sensors)
     base[rng.random(n_sensors) < 0.3] = np.nan
     idx = rng.integers(0, n_sensors, n)
@@ -33,8 +32,6 @@ def stream(rng, n, n_sensors=len(SENSORS), t0=0.0, rate=200.0):
     jump = rng.random(n) < 0.05
     r[jump] = rng.uniform(0.03, 0.33, jump.sum())
     r[rng.random(n) < 0.05] = np.nan
-    explained = rng.random(n) < 0.05
-    r[explained] = -np.abs(r[explained])
     return idx, r, t0 + np.arange(n) / rate
 
 
@@ -166,23 +163,26 @@ def test_a_new_obstacle_turns_safe_area_unsafe_at_once_with_drop_on_jump(drop):
         assert s.S[p] == 0.0 and s.U[p] == 1.0 and s.O[p] > 0.2 and m.window_fill([0])[0] == 1
 
 
-def test_an_echo_explained_by_a_robot_is_free_space_without_obstacle():
-    m = _single_sensor_map(0.1)
-    m.apply([0] * 5, [0.2] * 5, np.arange(5) * 0.05)  # an echo 0.2 m in front
-    p_front, p_echo = GRID.point_index(0.1, 0.5), GRID.point_index(0.2, 0.5)
-    assert m.memberships()[1][p_echo] > 0.5
-    O_before = m.memberships()[1][p_echo]
-    m.apply([0], [-0.2], [0.3])  # the same echo, now explained by a robot
-    E, O = m.memberships()
-    # an explained echo never drops the window: the real echoes before it still count
-    assert m.window_fill([0])[0] == 6 and O[p_echo] == O_before
-    w = m.aggregation.window_readings
-    m.apply([0] * w, [-0.2] * w, 0.35 + np.arange(w) * 0.01)  # the robot stays: old echoes leave
-    E, O = m.memberships()
-    assert m.window_fill([0])[0] == w and O.max() == 0.0
-    assert E[p_front] > 0.1 and E[p_echo] == 0.0
-    m.apply([0], [np.nan], [0.6])  # the robot leaves: a change of kind drops the window
+def test_an_echo_flickering_at_the_edge_of_the_range_is_no_jump():
+    m = _single_sensor_map(0.1)  # max range 0.3 m, delta_r 0.05 m
+    m.apply([0] * 4, [0.29, np.nan, 0.295, np.nan], np.arange(4) * 0.05)  # a wall at the range's edge
+    assert m.window_fill([0])[0] == 4
+    m.apply([0], [0.2], [0.25])  # an echo well inside the range: a new obstacle, the window drops
     assert m.window_fill([0])[0] == 1
+    m.apply([0], [np.nan], [0.3])  # it vanishes again: a jump too
+    assert m.window_fill([0])[0] == 1
+
+
+def test_hold_keeps_a_blinded_sensor_from_expiring():
+    m = _single_sensor_map(0.1)
+    m.apply(np.zeros(5, int), np.full(5, np.nan), np.arange(5) * 0.05)
+    E_before = m.memberships()[0].copy()
+    window = m.aggregation.window_s
+    m.hold([0], [0.2 + window])  # a robot blinded the sensor until then
+    assert m.expire(0.2 + window + 0.01).is_empty  # the held readings are still in the window
+    np.testing.assert_array_equal(m.memberships()[0], E_before)
+    assert not m.expire(0.2 + 2 * window + 0.01).is_empty  # once the hold is over they expire
+    assert m.window_fill([0])[0] == 0
 
 
 def test_forget_equals_never_having_heard_the_sensors():

@@ -78,12 +78,15 @@ def test_mixed_good_and_bad_batches_balance(core):
 
 def test_drop_batch_counts_its_readings(core):
     core.on_batches([("n0", one_round(core, range(10), 0, 1.0, 0.2))])
-    core.drop_batch(one_round(core, range(10), 1, 1.1, 0.2))
-    core.drop_batch(b"\x00" * (READINGS_HEADER_SIZE - 1))  # no header to count from
+    core.drop_batch("n0", one_round(core, range(10), 1, 1.1, 0.2))
+    core.drop_batch("n0", b"\x00" * (READINGS_HEADER_SIZE - 1))  # no header to count from
     c = core.counters
     assert (c.received, c.applied, c.dropped, c.batches, c.batches_malformed) == (20, 10, 10, 3, 1)
     assert_accounting(core)
     assert core.status().readings_dropped == 10
+    # the shed round's sequence numbers still count: the next round is no gap, so not "lost"
+    core.on_batches([("n0", one_round(core, range(10), 2, 1.2, 0.2))])
+    assert c.lost == 0 and c.applied == 20
 
 
 def test_sequence_gaps_are_lost_not_received(core):
