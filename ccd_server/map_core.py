@@ -88,11 +88,12 @@ class MapCore:
         return self.map.forget(idx) if idx.size else DirtyRegion.none()
 
     # ---- readings --------------------------------------------------------------------------------
-    def drop_batch(self, node_id: str, payload: bytes) -> None:
+    def drop_batch(self, node_id: str, payload: bytes, *, advance_seq: bool = True) -> None:
         """Count a batch shed under overload (its readings are dropped, not silently lost).
 
-        Its sequence numbers still advance the registry, so the shed readings are not counted
-        a second time as lost in transit."""
+        With ``advance_seq`` (the batch is older than everything still queued) its sequence
+        numbers advance the registry, so the shed readings are not counted a second time as
+        lost in transit."""
         self.counters.batches += 1
         try:
             records = decode_readings(payload)
@@ -105,7 +106,8 @@ class MapCore:
             return
         self.counters.received += int(records.shape[0])
         self.counters.dropped += int(records.shape[0])
-        self.registry.skip(node_id, records)
+        if advance_seq:
+            self.registry.skip(node_id, records)
 
     def on_batches(self, batches: list[tuple[str, bytes]]) -> DirtyRegion:
         """Decode, validate, filter and apply a burst of ``(node_id, payload)`` batches.

@@ -48,6 +48,7 @@ class MapService:
         self._update_pub = None
         self._backlog: collections.deque = collections.deque()  # drained, not yet applied
         self._backlog_scheduled = False
+        self._backlog_readings = 0
         self._queued_readings = 0  # readings pushed by the Zenoh thread
         self._taken_readings = 0   # readings the loop has processed
 
@@ -87,26 +88,39 @@ class MapService:
                 inbox.close()
 
     def _on_readings_sample(self, key: str, payload: bytes) -> None:
-        """Zenoh thread: queue the batch, or shed it when ``ccd.max_pending_readings`` are
-        already waiting (one subscriber, one thread: the counters are safe)."""
-        item = (self.keys.last_segment(key), payload)
-        n = peek_reading_count(payload) or 0
-        if self._queued_readings - self._taken_readings >= self.cfg.ccd.max_pending_readings:
-            self._shed.append(item)
-            return
-        self._queued_readings += n
-        self._readings.push(item)
+        """Zenoh thread: queue the batch (one subscriber, one thread: the counter is safe)."""
+        self._queued_readings += peek_reading_count(payload) or 0
+        self._readings.push((self.keys.last_segment(key), payload))
 
     def _overflow(self, item: tuple[str, bytes]) -> None:
-        self._queued_readings -= peek_reading_count(item[1]) or 0  # counted as shed, not queued
+        """The inbox's hard bound on samples was hit (the loop is not draining at all): the
+        newest batch is shed. Its readings count as dropped; as they are newer than what is
+        queued, their sequence numbers cannot be taken into account, so the gap they leave is
+        counted as lost as well. The normal bound, ``ccd.max_pending_readings``, sheds the
+        oldest instead (``_on_readings``) and has no such double count."""
         self._shed.append(item)
 
     # ---- loop-side handlers -------------------------------------------------------------------
     def _on_readings(self, items: list[tuple[str, bytes]]) -> None:
-        """A drained burst joins the loop-side backlog, which is applied in arrival order."""
-        self._backlog.extend(items)
+        """A drained burst joins the loop-side backlog, applied in arrival order. Beyond
+        ``ccd.max_pending_readings`` the **oldest** batches are shed (counted as dropped):
+        fresh readings matter more than stale ones, and shedding in order keeps the sequence
+        numbers consistent."""
+        for item in items:
+            self._backlog.append(item)
+            self._backlog_readings += peek_reading_count(item[1]) or 0
+        while self._backlog_readings > self.cfg.ccd.max_pending_readings and len(self._backlog) > 1:
+            node_id, payload = self._backlog.popleft()
+            self._backlog_readings -= peek_reading_count(payload) or 0
+            self._account(lambda: self.core.drop_batch(node_id, payload))
         if not self._backlog_scheduled:
             self._apply_backlog()
+
+    def _account(self, fn):
+        before = self.core.counters.received
+        out = fn()
+        self._taken_readings += self.core.counters.received - before
+        return out
 
     def _apply_backlog(self) -> None:
         """Apply at most ``MAX_READINGS_PER_STEP`` readings, then yield to the loop (queries,
@@ -114,15 +128,15 @@ class MapService:
         self._backlog_scheduled = False
         while self._shed:
             node_id, payload = self._shed.popleft()
-            self.core.drop_batch(node_id, payload)
+            self._queued_readings -= peek_reading_count(payload) or 0
+            self.core.drop_batch(node_id, payload, advance_seq=False)
         head, n = [], 0
         while self._backlog and n < MAX_READINGS_PER_STEP:
             item = self._backlog.popleft()
             head.append(item)
             n += peek_reading_count(item[1]) or 0
-        before = self.core.counters.received
-        dirty = self.core.on_batches(head)
-        self._taken_readings += self.core.counters.received - before
+        self._backlog_readings -= n
+        dirty = self._account(lambda: self.core.on_batches(head))
         if self._backlog:
             self._backlog_scheduled = True
             self._loop.call_soon(self._apply_backlog)

@@ -183,3 +183,32 @@ async def test_malformed_and_invalid_readings_are_counted_not_fatal(harness):
         assert st.readings_received == st.readings_applied + st.readings_filtered + st.readings_rejected + st.readings_dropped
     finally:
         peer.close()
+
+
+async def test_overload_sheds_the_oldest_batches_and_accounts_for_every_reading(endpoint):
+    cfg = small_cfg(ccd={"max_pending_readings": 200})
+    h = Harness(cfg, endpoint)
+    await h.start_ccd()
+    peer = h.open_peer()
+    try:
+        node = SensorNode(cfg, "node0", node_share(64, 1, 0), peer, epoch=time.time())
+        node.start()
+        core = h.service.core
+        await wait_for(lambda: core.registry.sensors_alive() == 64, what="placements")
+        sensors = scenario_sensors(cfg)
+        now = time.time()
+        # 20 rounds of all 64 sensors arrive in one burst: more than the 200 readings allowed
+        burst = [("node0", encode_readings(sensors.ids, np.full(64, k), np.full(64, now + 0.01 * k),
+                                           np.full(64, np.nan))) for k in range(20)]
+        h.service._on_readings(burst)
+        await wait_for(lambda: core.counters.received == 20 * 64, what="the burst accounted for")
+        c = core.counters
+        assert c.dropped >= 20 * 64 - 200 - 64 and c.applied + c.dropped == 20 * 64
+        assert c.rejected == 0 and c.lost == 0  # shed oldest first: sequence numbers stay consistent
+        # the readings kept are the newest: the next round follows on without a gap
+        h.service._on_readings([("node0", encode_readings(sensors.ids, np.full(64, 20), np.full(64, now + 0.3),
+                                                          np.full(64, np.nan)))])
+        assert c.lost == 0 and c.rejected == 0
+    finally:
+        peer.close()
+        await h.close()
