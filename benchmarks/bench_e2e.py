@@ -396,9 +396,9 @@ def _report(quick, n_events, records, timeouts, skipped, final, clear_m, walls, 
          "median delay ms", "max delay ms"], ev_rows,
         [f"one round = one node tick ({period_ms:.0f} ms); round 1 is the tick of the event itself; a plan through a box point with S >= "
          f"{cfg.planner.safe_threshold} is a valid plan on the map the CCD has",
-         "a sensor whose new echo is within drop_on_jump_m of its previous range (no echo counts as the maximum "
-         "range) keeps its window of older readings, so their 'free up to the maximum range' evidence fades "
-         "only as new readings push them out"]))
+         "a sensor whose new echo is within drop_on_jump_m of its previous echo, or an echo appearing within "
+         "delta_r of the maximum range, keeps its window of older readings, so their evidence fades only as "
+         "new readings push them out"]))
     targets = [target("p95 world event -> avoiding plan", percentile(d, 95) if d else float("inf"), "<=", 100.0, "ms"),
                target("events measured", len(records), ">=", n_events if quick else 30)]
     return {"name": NAME, "title": "End to end (obstacle -> new plan at the robot)", "tables": tables,

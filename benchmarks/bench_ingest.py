@@ -227,8 +227,8 @@ def run(quick: bool, profile: bool = False) -> dict:
     notes = [f"{N_NODES} node processes (`sensor-nodes run --rate 0`), {CONFIG.name} (1600 sensors, 5 m x 5 m "
              f"at 2.5 cm), " + ", ".join(f"{durations[bs]:g} s" for _l, bs in modes) + " of publishing per run, "
              f"{repeats} runs per mode, interleaved",
-             "'lost' counts sequence gaps; readings the CCD shed under overload are counted as dropped and, when "
-             "later readings of the same sensors arrive, again as lost (so lost is not part of the accounting)",
+             "'lost' counts sequence gaps (readings that never arrived); the CCD sheds its oldest backlog under "
+             "overload, counted as dropped, and their sequence numbers still count, so nothing is counted twice",
              "CCD rate: readings into the map / (last applied - first sample received), so a backlog the CCD "
              "drains after the nodes stopped counts against it; raw rate: header counts / (last - first sample)",
              "rejected readings by reason (all runs): " + (", ".join(
