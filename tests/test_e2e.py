@@ -77,17 +77,17 @@ def test_cli_processes_keep_a_live_map_and_world_commands_reach_it(tmp_path):
             return st if st and st["sensors_alive"] == 1600 and st["readings_applied"] > 40 * 1600 else None
 
         st = wait_for_sync(warm, timeout_s=60, interval_s=0.3, what="CCD status with 1600 live sensors")
-        assert st["nodes_alive"] == 2
+        assert st["nodes_alive"] == 2, st
         # a box in the middle of cell 190 (free before)
         cx, cy = grid.cell_center(190)
         before = np.load(io.BytesIO(query(session, "wsn/ccd/map")))
         r, c = grid.point_index(cx, cy)
-        assert before["S"][r, c] >= cfg.planner.safe_threshold
+        assert before["S"][r, c] >= cfg.planner.safe_threshold, before["S"][r - 2:r + 3, c - 2:c + 3]
         add = subprocess.run([sys.executable, "-m", "sensor_nodes.cli", "world", "add", "box1", "--rect",
                               f"{cx - 0.06},{cy - 0.06},{cx + 0.06},{cy + 0.06}", "--connect", ep],
                              cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert add.returncode == 0, add.stderr
-        assert "applied on 2/2 nodes" in add.stdout
+        assert "applied on 2/2 nodes" in add.stdout, add.stdout + add.stderr
 
         def blocked():
             m = np.load(io.BytesIO(query(session, "wsn/ccd/map")))
@@ -111,8 +111,9 @@ def test_cli_processes_keep_a_live_map_and_world_commands_reach_it(tmp_path):
             return st if st and st["nodes_alive"] == 1 else None
 
         st = wait_for_sync(one_node_left, timeout_s=5, interval_s=0.05, what="the killed node declared dead")
-        assert time.monotonic() - t_kill <= 2.0
-        assert st["sensors_alive"] == 800
+        elapsed = time.monotonic() - t_kill
+        assert elapsed <= 2.0, f"declared dead after {elapsed:.2f} s: {st}"
+        assert st["sensors_alive"] == 800, st
     finally:
         session.close()
         codes = stop(procs)
