@@ -65,6 +65,11 @@ async def _serve(cfg, args) -> int:
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
+    t0 = time.monotonic()
+    from .warmup import compile_kernels
+
+    compile_kernels(cfg)  # before going live: a compile mid-service would stall the loop
+    log.info("kernels ready in %.1f s", time.monotonic() - t0)
     bus = Bus.open(cfg.network, listen=listen, connect=connect)
     try:
         maps = MapService(cfg, bus, with_baselines=not args.no_baselines)

@@ -31,7 +31,7 @@ from ccd_server.config import load_config
 from ccd_server.geometry import Grid, scenario_sensors
 from ccd_server.protocol import CcdStatus, Keys, WorldEvent
 
-WARMUP_TIMEOUT_S = 30.0
+WARMUP_TIMEOUT_S = 120.0  # a cold machine first compiles the numba kernels (tens of seconds)
 
 
 def _free_endpoint() -> str:

@@ -76,7 +76,7 @@ def test_cli_processes_keep_a_live_map_and_world_commands_reach_it(tmp_path):
             st = json.loads(raw) if raw else None
             return st if st and st["sensors_alive"] == 1600 and st["readings_applied"] > 40 * 1600 else None
 
-        st = wait_for_sync(warm, timeout_s=60, interval_s=0.3, what="CCD status with 1600 live sensors")
+        st = wait_for_sync(warm, timeout_s=120, interval_s=0.3, what="CCD status with 1600 live sensors")
         assert st["nodes_alive"] == 2, st
         # a box in the middle of cell 190 (free before)
         cx, cy = grid.cell_center(190)
