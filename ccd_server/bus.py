@@ -224,10 +224,6 @@ class AsyncInbox:
                 return False
         return True
 
-    def pending(self) -> int:
-        with self._lock:
-            return len(self._items)
-
     def _drain(self) -> None:
         with self._lock:
             items, self._items = self._items, []

@@ -15,7 +15,6 @@ Decoding errors raise ``MessageError``; the I/O layer counts and drops them.
 from __future__ import annotations
 
 import json
-import math
 import re
 import struct
 import sys
@@ -353,10 +352,6 @@ def write_schemas(folder: str | Path) -> list[Path]:
         p.write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n", encoding="utf-8")
         written.append(p)
     return written
-
-
-def finite(x: float) -> bool:
-    return isinstance(x, (int, float)) and math.isfinite(x)
 
 
 if __name__ == "__main__":  # python -m ccd_server.protocol --write-schemas docs/schemas

@@ -52,11 +52,5 @@ class DirtyRegion:
         return DirtyRegion(max(0, self.row0 - margin), min(shape[0], self.row1 + margin),
                            max(0, self.col0 - margin), min(shape[1], self.col1 + margin))
 
-    def intersects(self, other: "DirtyRegion") -> bool:
-        if self.is_empty or other.is_empty:
-            return False
-        return (self.row0 < other.row1 and other.row0 < self.row1
-                and self.col0 < other.col1 and other.col0 < self.col1)
-
     def as_list(self) -> list[int]:
         return [self.row0, self.row1, self.col0, self.col1]
