@@ -116,6 +116,13 @@ def raster_position(grid: Grid, x_m: float, y_m: float) -> tuple[float, float]:
     return ((grid.height_m - y_m) / grid.resolution_m - 0.5, x_m / grid.resolution_m - 0.5)
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    """A view callers cannot write through (the field's arrays change only by its methods)."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
 class CostField:
     """Lethal flags and node weights of one robot on the fine raster.
 
@@ -156,30 +163,22 @@ class CostField:
     @property
     def lethal(self) -> np.ndarray:
         """Effective lethal flags, shape ``self.shape``, bool, read-only view."""
-        v = self._lethal.view()
-        v.flags.writeable = False
-        return v
+        return _read_only(self._lethal)
 
     @property
     def weight(self) -> np.ndarray:
         """Node weights (>= 1, dimensionless), shape ``self.shape``, float64, read-only view."""
-        v = self._weight.view()
-        v.flags.writeable = False
-        return v
+        return _read_only(self._weight)
 
     @property
     def others_mask(self) -> np.ndarray:
         """Points lethal because of other robots' discs, bool, read-only view."""
-        v = self._others.view()
-        v.flags.writeable = False
-        return v
+        return _read_only(self._others)
 
     @property
     def body_mask(self) -> np.ndarray:
         """Map points treated as this robot's own body (see ``set_own_body``), read-only view."""
-        v = self._body.view()
-        v.flags.writeable = False
-        return v
+        return _read_only(self._body)
 
     # ---- map input ----------------------------------------------------------------------------
     def quantised_weight(self, u: np.ndarray) -> np.ndarray:

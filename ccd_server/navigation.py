@@ -21,7 +21,7 @@ gets an empty ``no_path`` plan. Sensor noise therefore does not make the plan fl
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -72,8 +72,6 @@ class RobotTrack:
     last_plan_t: float = -1e18
     last_sent_t: float = -1e18
     last_msg: PathMsg | None = None
-    replans: int = 0
-    history: list = field(default_factory=list)  # (stamp, reason, plan_id)
 
 
 class Navigator:
@@ -204,7 +202,6 @@ class Navigator:
                           reason="no_path", stamp=now, detail=detail)
         tr.last_msg = msg
         tr.last_sent_t = now
-        tr.history.append((now, msg.reason, msg.plan_id))
         return msg
 
     def due(self, now: float, map_version: int) -> list[tuple[str, PathMsg]]:
@@ -229,7 +226,6 @@ class Navigator:
         new = tr.planner.plan(start)
         tr.last_plan_t = now
         tr.dirty = False
-        tr.replans += 1
         old_path = tr.plan_path
         touched, tr.touched_corridor = tr.touched_corridor, False
         reason = None
