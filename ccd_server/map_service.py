@@ -175,7 +175,7 @@ class MapService:
 
     def _spawn_world_refresh(self) -> None:
         """Simulation only: rasterise the nodes' world as ground truth for the map file."""
-        from sensor_nodes.world import shape_contains, parse_shape
+        from sensor_nodes.world import parse_shape, rasterize_shapes
 
         grid = self.core.grid
 
@@ -187,14 +187,13 @@ class MapService:
                 state = WorldState.from_bytes(replies[0][1])
             except MessageError:
                 return None
-            X, Y = grid.world_points()
-            truth = np.zeros(grid.shape, dtype=np.uint8)
+            shapes = []
             for ob in state.obstacles:
                 try:
-                    truth |= shape_contains(parse_shape(ob["shape"]), X, Y).astype(np.uint8)
-                except (KeyError, ValueError, TypeError):
+                    shapes.append(parse_shape(ob["shape"]))
+                except (KeyError, ValueError, TypeError):  # a node sent a bad shape: skip it
                     continue
-            return truth
+            return rasterize_shapes(grid, shapes)
 
         async def run():
             truth = await self._loop.run_in_executor(None, fetch)

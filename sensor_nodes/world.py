@@ -132,6 +132,26 @@ def shape_contains(shape, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def rasterize_shapes(grid: Grid, shapes) -> np.ndarray:
+    """(rows, cols) uint8 raster of ``grid``: 1 where a point centre lies in any of ``shapes``
+    (shape models or their config dicts), row 0 at the top. Each shape is tested only on the
+    raster window of its bounding box."""
+    out = np.zeros(grid.shape, dtype=np.uint8)
+    xs, ys = grid.x_m, grid.y_m
+    for shape in shapes:
+        shape = parse_shape(shape)
+        x0, y0, x1, y1 = shape_bounds(shape)
+        j0, j1 = np.searchsorted(xs, x0, "left"), np.searchsorted(xs, x1, "right")
+        # ys descends: rows with y in [y0, y1]
+        i0 = int(np.searchsorted(-ys, -y1, "left"))
+        i1 = int(np.searchsorted(-ys, -y0, "right"))
+        if j1 <= j0 or i1 <= i0:
+            continue
+        X, Y = np.meshgrid(xs[j0:j1], ys[i0:i1])
+        out[i0:i1, j0:j1] |= shape_contains(shape, X, Y).astype(np.uint8)
+    return out
+
+
 class World:
     """Obstacles (config + run-time commands) and robot discs, at scenario time ``t``.
 
@@ -259,21 +279,8 @@ class World:
     def rasterize(self, grid: Grid | None = None) -> np.ndarray:
         """Ground truth (rows, cols) uint8 of ``grid`` (default the world's): 1 where a point
         centre lies in an active obstacle (robots excluded), row 0 at the top."""
-        grid = self.grid if grid is None else grid
-        out = np.zeros(grid.shape, dtype=np.uint8)
-        xs, ys = grid.x_m, grid.y_m
-        for oid in self.active_ids:
-            shape = self._obstacles[oid].shape
-            x0, y0, x1, y1 = shape_bounds(shape)
-            j0, j1 = np.searchsorted(xs, x0, "left"), np.searchsorted(xs, x1, "right")
-            # ys descends: rows with y in [y0, y1]
-            i0 = int(np.searchsorted(-ys, -y1, "left"))
-            i1 = int(np.searchsorted(-ys, -y0, "right"))
-            if j1 <= j0 or i1 <= i0:
-                continue
-            X, Y = np.meshgrid(xs[j0:j1], ys[i0:i1])
-            out[i0:i1, j0:j1] |= shape_contains(shape, X, Y).astype(np.uint8)
-        return out
+        return rasterize_shapes(self.grid if grid is None else grid,
+                                [self._obstacles[oid].shape for oid in self.active_ids])
 
     def snapshot(self) -> list[dict]:
         """Active obstacles as ``[{"id": ..., "shape": <config dict>}]``, in obstacle order."""
@@ -281,4 +288,4 @@ class World:
                 for oid in self.active_ids]
 
 
-__all__ = ["World", "WorldEvent", "parse_shape", "shape_outline", "shape_bounds", "shape_contains"]
+__all__ = ["World", "WorldEvent", "rasterize_shapes", "parse_shape", "shape_outline", "shape_bounds", "shape_contains"]
