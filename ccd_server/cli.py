@@ -3,10 +3,13 @@
 ::
 
     ccd-server build-map --config FILE --rounds N --out map.npz [--png map.png]
-    ccd-server run --config FILE [--listen EP] [--connect EP] [--no-nav]
+    ccd-server run --config FILE [--listen EP] [--connect EP] [--no-nav] [--tiles COLSxROWS]
+    ccd-server tile-worker --config FILE --tiles COLSxROWS --tile ID --connect EP
 
 ``build-map`` is the paper's first experiment offline (one process, no network). ``run`` is the
 live asyncio service: the fuzzy global map from the sensor network, and robot navigation on it.
+With ``--tiles`` the map is sharded over one worker process per tile (``tile-worker``, started
+and supervised by ``run``) and the main process stitches, serves and plans (``tiled_service``).
 """
 
 from __future__ import annotations
@@ -15,7 +18,10 @@ import argparse
 import asyncio
 import json
 import logging
+import os
+import re
 import signal
+import socket
 import sys
 import time
 from pathlib import Path
@@ -24,8 +30,12 @@ import numpy as np
 
 from .cli_common import add_common_options, load_scenario, network_overrides, run_cli
 from .errors import ConfigError
+from .geometry import Grid
+from .tiling import TileLayout
 
 log = logging.getLogger("ccd_server")
+
+WATCH_S = 0.5  # how often the tiled CCD checks its workers (and a worker its parent)
 
 
 def cmd_build_map(args) -> int:
@@ -70,10 +80,24 @@ async def _serve(cfg, args) -> int:
 
     compile_kernels(cfg)  # before going live: a compile mid-service would stall the loop
     log.info("kernels ready in %.1f s", time.monotonic() - t0)
+    tiles = args.tiles or cfg.ccd.tiles
+    layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
+    if layout is not None:
+        listen = [concrete_endpoint(ep) for ep in listen]  # the workers connect to it
     bus = Bus.open(cfg.network, listen=listen, connect=connect)
+    pool = None
     try:
-        maps = MapService(cfg, bus, with_baselines=not args.no_baselines)
+        if layout is None:
+            maps = MapService(cfg, bus, with_baselines=not args.no_baselines)
+        else:
+            from .tiled_service import TiledMapService
+            from .tile_workers import WorkerPool
+
+            maps = TiledMapService(cfg, bus, layout)
+            pool = WorkerPool(cfg, layout, listen + connect, log_level=args.log_level)
         await maps.start()
+        if pool is not None:
+            pool.start()
         nav = None
         if not args.no_nav:
             from .nav_service import NavService
@@ -82,25 +106,85 @@ async def _serve(cfg, args) -> int:
             await nav.start()
         log.info("ccd-server running (listen %s, connect %s); Ctrl-C to stop", listen, connect)
         started = time.monotonic()
+        last_report = started
         while not stop.is_set():
             try:
-                await asyncio.wait_for(stop.wait(), timeout=args.report_s)
+                await asyncio.wait_for(stop.wait(), timeout=WATCH_S)
             except asyncio.TimeoutError:
-                st = maps.core.status(robots=maps.robot_ids())
+                pass
+            if pool is not None:
+                pool.check()
+            now = time.monotonic()
+            if now - last_report >= args.report_s:
+                last_report = now
+                st = maps.status()
                 log.info("up %.0fs: map v%d, %d nodes, %d sensors alive, readings applied %d "
                          "filtered %d rejected %d dropped %d lost %d",
-                         time.monotonic() - started, st.map_version, st.nodes_alive, st.sensors_alive,
+                         now - started, st.map_version, st.nodes_alive, st.sensors_alive,
                          st.readings_applied, st.readings_filtered, st.readings_rejected,
                          st.readings_dropped, st.readings_lost)
-            if args.duration is not None and time.monotonic() - started >= args.duration:
+            if args.duration is not None and now - started >= args.duration:
                 break
         if nav is not None:
             await nav.stop()
         await maps.stop()
     finally:
+        if pool is not None:
+            pool.stop()
         bus.close()
     log.info("ccd-server stopped")
     return 0
+
+
+def concrete_endpoint(ep: str) -> str:
+    """``tcp/127.0.0.1:0`` with a free port filled in (others connect to it); others as given."""
+    m = re.match(r"^(tcp|udp)/(.+):0$", ep)
+    if not m:
+        return ep
+    host = m.group(2).strip("[]")
+    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        port = sock.getsockname()[1]
+    return f"{m.group(1)}/{m.group(2)}:{port}"
+
+
+async def _serve_tile(cfg, args) -> int:
+    from .bus import Bus
+    from .map_service import MapService
+    from .warmup import compile_kernels
+
+    tiles = args.tiles or cfg.ccd.tiles
+    if not tiles:
+        raise ConfigError("tile-worker needs --tiles COLSxROWS (or ccd.tiles)")
+    tile = TileLayout.of(Grid.from_config(cfg.area), tiles).tile(args.tile)
+    listen, connect = network_overrides(cfg, args)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    compile_kernels(cfg)
+    bus = Bus.open(cfg.network, listen=listen, connect=connect)
+    try:
+        maps = MapService(cfg, bus, with_baselines=False, tile=tile)
+        await maps.start()
+        log.info("tile worker %s running", tile.id)
+        while not stop.is_set():
+            try:
+                await asyncio.wait_for(stop.wait(), timeout=WATCH_S)
+            except asyncio.TimeoutError:
+                if args.parent_pid is not None and os.getppid() != args.parent_pid:
+                    log.warning("tile worker %s: the coordinator is gone, stopping", tile.id)
+                    break
+        await maps.stop()
+    finally:
+        bus.close()
+    return 0
+
+
+def cmd_tile_worker(args) -> int:
+    cfg = load_scenario(args)
+    return asyncio.run(_serve_tile(cfg, args))
 
 
 def cmd_run(args) -> int:
@@ -123,7 +207,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-baselines", action="store_true", help="skip the log-odds baseline (faster)")
     r.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     r.add_argument("--report-s", type=float, default=10.0, help="status log period, seconds")
+    r.add_argument("--tiles", default=None, metavar="COLSxROWS",
+                   help="shard the map over this many worker processes, e.g. 2x1 (ccd.tiles)")
     r.set_defaults(func=cmd_run)
+    w = sub.add_parser("tile-worker", help="one tile of a tiled CCD (run --tiles starts these)")
+    add_common_options(w)
+    w.add_argument("--tiles", default=None, metavar="COLSxROWS", help="the layout (ccd.tiles)")
+    w.add_argument("--tile", required=True, help="which tile, e.g. r0c1")
+    w.add_argument("--parent-pid", type=int, default=None, help="stop when this process is gone")
+    w.set_defaults(func=cmd_tile_worker)
     return ap
 
 

@@ -38,17 +38,25 @@ def _bearing_off(dx, dy, heading):
 
 
 @njit(cache=True)
-def _scan(sx, sy, heading, half, radius, height, res, n_rows, n_cols, fill,
-          offsets, points, rho, theta, bbox):
-    """Count (fill=False) or fill (fill=True) the cone points of every sensor."""
+def _scan(sx, sy, heading, half, radius, height, res, window, fill,
+          offsets, points, rho, theta, bbox, cover):
+    """Count (fill=False) or fill (fill=True) the cone points of every sensor.
+
+    Only raster rows ``window[0]:window[1]`` and columns ``window[2]:window[3]`` are scanned
+    (global indices, so each point's distance and bearing are computed exactly as on the full
+    raster); points and bboxes are stored in the window's own coordinates. The counting pass
+    also counts, per window point, the cones covering it (when ``cover`` is not empty)."""
     n = sx.shape[0]
+    wr0, wr1, wc0, wc1 = window[0], window[1], window[2], window[3]
+    w_rows, w_cols = wr1 - wr0, wc1 - wc0
+    count_cover = cover.shape[0] > 0
     for s in range(n):
-        r0 = max(0, int(math.floor((height - sy[s] - radius[s]) / res - 0.5)))
-        r1 = min(n_rows, int(math.ceil((height - sy[s] + radius[s]) / res - 0.5)) + 1)
-        c0 = max(0, int(math.floor((sx[s] - radius[s]) / res - 0.5)))
-        c1 = min(n_cols, int(math.ceil((sx[s] + radius[s]) / res - 0.5)) + 1)
+        r0 = max(wr0, int(math.floor((height - sy[s] - radius[s]) / res - 0.5)))
+        r1 = min(wr1, int(math.ceil((height - sy[s] + radius[s]) / res - 0.5)) + 1)
+        c0 = max(wc0, int(math.floor((sx[s] - radius[s]) / res - 0.5)))
+        c1 = min(wc1, int(math.ceil((sx[s] + radius[s]) / res - 0.5)) + 1)
         k = offsets[s]
-        br0, br1, bc0, bc1 = n_rows, 0, n_cols, 0
+        br0, br1, bc0, bc1 = w_rows, 0, w_cols, 0
         for i in range(r0, r1):
             dy = height - (i + 0.5) * res - sy[s]
             for j in range(c0, c1):
@@ -59,15 +67,18 @@ def _scan(sx, sy, heading, half, radius, height, res, n_rows, n_cols, fill,
                 off = 0.0 if d == 0.0 else _bearing_off(dx, dy, heading[s])
                 if abs(off) > half[s] + ANGLE_TOLERANCE_RAD:
                     continue
+                li, lj = i - wr0, j - wc0
                 if fill:
-                    points[k] = i * n_cols + j
+                    points[k] = li * w_cols + lj
                     rho[k] = d
                     theta[k] = off
                 else:
-                    br0 = min(br0, i)
-                    br1 = max(br1, i + 1)
-                    bc0 = min(bc0, j)
-                    bc1 = max(bc1, j + 1)
+                    br0 = min(br0, li)
+                    br1 = max(br1, li + 1)
+                    bc0 = min(bc0, lj)
+                    bc1 = max(bc1, lj + 1)
+                    if count_cover:
+                        cover[li * w_cols + lj] += 1
                 k += 1
         if fill:
             lo = offsets[s]
@@ -82,6 +93,51 @@ def _scan(sx, sy, heading, half, radius, height, res, n_rows, n_cols, fill,
                 bbox[s, 1] = br1
                 bbox[s, 2] = bc0
                 bbox[s, 3] = bc1
+
+
+def _scan_args(grid: Grid, sensors: SensorArray, model: SensorModelConfig,
+               window: DirtyRegion | None):
+    rows, cols = grid.shape
+    window = DirtyRegion.full(grid.shape) if window is None else window
+    if not (0 <= window.row0 < window.row1 <= rows and 0 <= window.col0 < window.col1 <= cols):
+        raise ValueError(f"window {window.as_list()} is not a non-empty part of the raster {grid.shape}")
+    half = np.ascontiguousarray(sensors.aperture_rad, dtype=np.float64) / 2.0
+    radius = np.ascontiguousarray(sensors.max_range_m, dtype=np.float64) + model.delta_r_m
+    args = (np.ascontiguousarray(sensors.x_m, dtype=np.float64),
+            np.ascontiguousarray(sensors.y_m, dtype=np.float64),
+            np.ascontiguousarray(sensors.heading_rad, dtype=np.float64), half, radius,
+            float(grid.height_m), float(grid.resolution_m),
+            np.array([window.row0, window.row1, window.col0, window.col1], dtype=np.int64))
+    return args, len(sensors), window
+
+
+@dataclass(frozen=True)
+class ConeFootprints:
+    """Where the cones fall, without building the table: what routing and fixed-point scaling
+    need to know about the whole raster (cheap: one counting pass, no per-point storage).
+
+    Attributes
+    ----------
+    bbox : (n, 4) int64, each sensor's cone bbox ``row0, row1, col0, col1`` on the full raster
+        (all zero for a sensor that sees no point), equal to ``ConeTable.build(...).bbox``.
+    max_cover : int, the most cones covering any one raster point.
+    """
+
+    bbox: np.ndarray
+    max_cover: int
+
+    @classmethod
+    def of(cls, grid: Grid, sensors: SensorArray, model: SensorModelConfig, *,
+           count_cover: bool = True) -> "ConeFootprints":
+        """``count_cover=False`` skips the per-point count (``max_cover`` is then 0)."""
+        args, n, _ = _scan_args(grid, sensors, model, None)
+        offsets = np.zeros(n + 1, dtype=np.int64)
+        bbox = np.zeros((n, 4), dtype=np.int64)
+        empty_i = np.zeros(0, dtype=np.int64)
+        empty_f = np.zeros(0, dtype=np.float64)
+        cover = np.zeros(grid.shape[0] * grid.shape[1] if count_cover else 0, dtype=np.int32)
+        _scan(*args, False, offsets, empty_i, empty_f, empty_f, bbox, cover)
+        return cls(bbox=bbox, max_cover=int(cover.max()) if cover.size else 0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,36 +171,36 @@ class ConeTable:
     delta_r_m: float
 
     @classmethod
-    def build(cls, grid: Grid, sensors: SensorArray, model: SensorModelConfig) -> "ConeTable":
-        """Precompute every sensor's cone on ``grid``'s fine raster."""
+    def build(cls, grid: Grid, sensors: SensorArray, model: SensorModelConfig,
+              window: DirtyRegion | None = None) -> "ConeTable":
+        """Precompute every sensor's cone on ``grid``'s fine raster, or on a rectangle of it.
+
+        With ``window`` (raster rows/cols, half-open) the table covers only that rectangle: its
+        ``shape`` is the window's, point indices and bboxes are window-local, and every entry
+        equals the full table's entry for the same point bit for bit (a map tile, ``tiling``).
+        """
         from .fuzzy_model import angular_modulation, f_radial
 
-        n_rows, n_cols = grid.shape
-        n = len(sensors)
-        sx = np.ascontiguousarray(sensors.x_m, dtype=np.float64)
-        sy = np.ascontiguousarray(sensors.y_m, dtype=np.float64)
-        heading = np.ascontiguousarray(sensors.heading_rad, dtype=np.float64)
-        half = np.ascontiguousarray(sensors.aperture_rad, dtype=np.float64) / 2.0
-        max_range = np.ascontiguousarray(sensors.max_range_m, dtype=np.float64)
-        radius = max_range + model.delta_r_m
+        args, n, window = _scan_args(grid, sensors, model, window)
+        half = args[3]
         offsets = np.zeros(n + 1, dtype=np.int64)
         bbox = np.zeros((n, 4), dtype=np.int64)
         empty_i = np.zeros(0, dtype=np.int64)
         empty_f = np.zeros(0, dtype=np.float64)
-        args = (sx, sy, heading, half, radius, float(grid.height_m), float(grid.resolution_m),
-                n_rows, n_cols)
-        _scan(*args, False, offsets, empty_i, empty_f, empty_f, bbox)
+        no_cover = np.zeros(0, dtype=np.int32)
+        _scan(*args, False, offsets, empty_i, empty_f, empty_f, bbox, no_cover)
         m = int(offsets[-1])
         points = np.empty(m, dtype=np.int64)
         rho = np.empty(m, dtype=np.float64)
         theta = np.empty(m, dtype=np.float64)
-        _scan(*args, True, offsets, points, rho, theta, bbox)
+        _scan(*args, True, offsets, points, rho, theta, bbox, no_cover)
         weight = f_radial(rho, model.d_v_m)
         if model.angular_modulation:
             owner_half = np.repeat(half, np.diff(offsets))
             weight = weight * angular_modulation(theta, owner_half)
-        return cls(shape=(n_rows, n_cols), offsets=offsets, points=points, rho=rho,
-                   theta_off=theta, weight=weight, bbox=bbox, max_range_m=max_range,
+        return cls(shape=(window.row1 - window.row0, window.col1 - window.col0), offsets=offsets,
+                   points=points, rho=rho, theta_off=theta, weight=weight, bbox=bbox,
+                   max_range_m=np.ascontiguousarray(sensors.max_range_m, dtype=np.float64),
                    half_aperture_rad=half, delta_r_m=float(model.delta_r_m))
 
     # ---- queries -------------------------------------------------------------------------------
@@ -191,4 +247,4 @@ class ConeTable:
         return inv_offsets, order
 
 
-__all__ = ["ConeTable", "ANGLE_TOLERANCE_RAD"]
+__all__ = ["ConeTable", "ConeFootprints", "ANGLE_TOLERANCE_RAD"]

@@ -286,6 +286,13 @@ class CcdConfig(_Model):
     max_pending_readings: int = Field(2_000_000, ge=1, description="beyond this, drop and count")
     placement_tolerance_m: float = Field(1e-3, ge=0)
     robot_echo_margin_m: float = Field(0.03, ge=0, description="echo this close to a robot is its own")
+    tiles: str | None = Field(
+        None, pattern=r"^[1-9][0-9]*x[1-9][0-9]*$",
+        description="COLSxROWS: shard the map over this many worker processes (run --tiles); "
+                    "None = one process")
+    worker_restarts: int = Field(3, ge=0, description="a tiled CCD restarts a dead worker this often")
+    tile_publish_interval_s: float = Field(
+        0.02, gt=0, description="a tile worker sends its changed sums to the coordinator this often")
 
 
 class ScenarioConfig(_Model):

@@ -288,8 +288,9 @@ def _drop_kernel(sensor_index, cutoff, union, st, cone, par, acc):
 
 
 # ---- shared views ----------------------------------------------------------------------------
-class _MapViews:
-    """Read access shared by the fast and the reference map (they provide ``_transformed``)."""
+class MapViews:
+    """The fuzzy sets of a map that provides its transformed sums (``_transformed``): shared by
+    the fast map, the reference map and the tiled CCD's stitched map."""
 
     def _transformed(self, region: DirtyRegion | None) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
@@ -304,6 +305,13 @@ class _MapViews:
     def sets(self, region: DirtyRegion | None = None) -> FuzzySets:
         """E, O, A, I, S, U (2-D float64) of the region's crop or the full raster."""
         return derive_sets(*self.memberships(region))
+
+
+class _WindowedMapViews(MapViews):
+    """Plus the per-sensor windows, which a map fed with readings holds (``_fill_array``)."""
+
+    def _fill_array(self) -> np.ndarray:
+        raise NotImplementedError
 
     def window_fill(self, sensor_index=None) -> np.ndarray:
         """Readings currently in the windows of some sensors (all when None), int64."""
@@ -328,7 +336,7 @@ def _check_readings(n_sensors: int, sensor_index, ranges, stamps):
 
 
 # ---- the fast map ----------------------------------------------------------------------------
-class FuzzyMap(_MapViews):
+class FuzzyMap(_WindowedMapViews):
     """The fuzzy map of a raster, fed with readings of a static sensor array.
 
     Parameters
@@ -337,6 +345,13 @@ class FuzzyMap(_MapViews):
         Raster, sensor placements, sonar model and fusion settings.
     cones : ConeTable, optional
         Precomputed cones of ``sensors`` on ``grid`` (share one between maps); built if None.
+    window : DirtyRegion, optional
+        Keep only this rectangle of the raster (a map tile, ``tiling``): arrays, point indices and
+        returned regions are then window-local. A tile's sums equal the full map's sums over the
+        same points bit for bit, given the same ``max_cover``.
+    max_cover : int, optional
+        The most cones covering any raster point of the *whole* raster (it sets the fixed-point
+        scale); taken from the cone table if None, which for a tile would be the tile's own.
 
     Attributes
     ----------
@@ -345,12 +360,14 @@ class FuzzyMap(_MapViews):
     """
 
     def __init__(self, grid: Grid, sensors: SensorArray, model: SensorModelConfig,
-                 aggregation: AggregationConfig, cones: ConeTable | None = None):
+                 aggregation: AggregationConfig, cones: ConeTable | None = None, *,
+                 window: DirtyRegion | None = None, max_cover: int | None = None):
         self.grid, self.sensors, self.model, self.aggregation = grid, sensors, model, aggregation
-        self.cones = c = ConeTable.build(grid, sensors, model) if cones is None else cones
-        if c.shape != grid.shape or c.n_sensors != len(sensors):
-            raise ValueError("cone table does not match the grid or the sensor array")
-        self.shape = grid.shape
+        self.window = DirtyRegion.full(grid.shape) if window is None else window
+        self.cones = c = ConeTable.build(grid, sensors, model, window) if cones is None else cones
+        self.shape = (self.window.row1 - self.window.row0, self.window.col1 - self.window.col0)
+        if c.shape != self.shape or c.n_sensors != len(sensors):
+            raise ValueError("cone table does not match the grid (or window) or the sensor array")
         n, w = len(sensors), aggregation.window_readings
         union, lam = aggregation.union, aggregation.dombi_lambda
         self._union = UNION_CODES[union]
@@ -362,8 +379,9 @@ class FuzzyMap(_MapViews):
         self._head = np.zeros(n, dtype=np.int64)
         self._fill = np.zeros(n, dtype=np.int64)
         # fixed point: a point's sum has at most window * (sensors covering it) terms
-        cover = int(np.bincount(c.points, minlength=1).max()) if c.points.size else 1
-        terms = 1 if self._union == _MAX else w * cover
+        if max_cover is None:
+            max_cover = int(np.bincount(c.points, minlength=1).max()) if c.points.size else 1
+        terms = 1 if self._union == _MAX else w * max(int(max_cover), 1)
         top = float(to_transformed(max(model.k_e, model.k_o), union, lam))
         self.scale = fixed_point_scale(top, terms)
         front = np.floor(to_transformed(model.k_e * c.weight, union, lam) * self.scale + 0.5).astype(np.int64)
@@ -476,7 +494,7 @@ class FuzzyMap(_MapViews):
         readings must live in one of them only (ValueError otherwise). The result equals one
         accumulation of both maps' readings, bit for bit and in any merge order.
         """
-        if (other.shape != self.shape or len(other.sensors) != len(self.sensors)
+        if (other.window != self.window or len(other.sensors) != len(self.sensors)
                 or other.aggregation != self.aggregation or other.model != self.model
                 or other.scale != self.scale):
             raise ValueError("can only merge maps of the same grid, sensors and settings")
@@ -501,14 +519,15 @@ class FuzzyMap(_MapViews):
         if not maps:
             raise ValueError("nothing to merge")
         first = maps[0]
-        out = cls(first.grid, first.sensors, first.model, first.aggregation, cones=first.cones)
+        out = cls(first.grid, first.sensors, first.model, first.aggregation, cones=first.cones,
+                  window=first.window)
         for m in maps:
             out.merge_from(m)
         return out
 
 
 # ---- the reference map -----------------------------------------------------------------------
-class ReferenceFuzzyMap(_MapViews):
+class ReferenceFuzzyMap(_WindowedMapViews):
     """The same map, one reading at a time in plain numpy (the yardstick for ``FuzzyMap``).
 
     Same constructor, ``apply``, ``expire``, ``forget``, ``sets``, ``memberships``,

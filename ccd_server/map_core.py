@@ -23,12 +23,14 @@ import numpy as np
 from .baselines import LogOddsGrid, binary_occupancy
 from .config import ScenarioConfig
 from .errors import MessageError
+from .cones import ConeFootprints
 from .fuzzy_map import FuzzyMap
 from .geometry import Grid, scenario_sensors
 from .protocol import CcdStatus, SensorAnnouncement, decode_readings, peek_reading_count
 from .regions import DirtyRegion
 from .registry import AnnounceResult, SensorRegistry
 from .robot_filter import robot_explained
+from .tiling import Tile, bbox_meets
 
 log = logging.getLogger("ccd_server.map")
 
@@ -52,12 +54,26 @@ class Counters:
 
 
 class MapCore:
-    def __init__(self, cfg: ScenarioConfig, *, with_baselines: bool = True) -> None:
+    """The whole map, or with ``tile`` one tile of it (a tiled CCD's worker, ``tiling``): then
+    the map covers only the tile's rectangle (its regions are tile-local), readings of sensors
+    whose cones miss the tile are rejected as ``not_in_tile``, and there is no baseline."""
+
+    def __init__(self, cfg: ScenarioConfig, *, with_baselines: bool = True,
+                 tile: Tile | None = None) -> None:
         self.cfg = cfg
         self.grid = Grid.from_config(cfg.area)
         self.sensors = scenario_sensors(cfg)
         self.registry = SensorRegistry(self.sensors, cfg.ccd.placement_tolerance_m)
-        self.map = FuzzyMap(self.grid, self.sensors, cfg.sensor_model, cfg.aggregation)
+        self.tile = tile
+        if tile is None:
+            self.map = FuzzyMap(self.grid, self.sensors, cfg.sensor_model, cfg.aggregation)
+            self.in_tile = None
+        else:
+            whole = ConeFootprints.of(self.grid, self.sensors, cfg.sensor_model)
+            self.map = FuzzyMap(self.grid, self.sensors, cfg.sensor_model, cfg.aggregation,
+                                window=tile.region, max_cover=whole.max_cover)
+            self.in_tile = bbox_meets(whole.bbox, tile.region)
+            with_baselines = False
         self.logodds = (LogOddsGrid(self.grid, self.sensors, cfg.sensor_model, cfg.baselines,
                                     cones=self.map.cones) if with_baselines else None)
         self.counters = Counters()
@@ -136,10 +152,16 @@ class MapCore:
             v = self.registry.validate(node_id, records)
             c.reject(v.rejected)
             c.lost += v.lost
-            if v.index.size:
-                parts_i.append(v.index)
-                parts_r.append(v.range_m)
-                parts_t.append(v.stamp)
+            index, range_m, stamp = v.index, v.range_m, v.stamp
+            if self.in_tile is not None and index.size:
+                mine = self.in_tile[index]
+                if not mine.all():  # a node routing with another layout: say so, never apply
+                    c.reject({"not_in_tile": int(index.size - mine.sum())})
+                    index, range_m, stamp = index[mine], range_m[mine], stamp[mine]
+            if index.size:
+                parts_i.append(index)
+                parts_r.append(range_m)
+                parts_t.append(stamp)
         if not parts_i:
             return DirtyRegion.none()
         idx = np.concatenate(parts_i)
@@ -187,6 +209,8 @@ class MapCore:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The map file's arrays (``build-map``'s ``.npz`` and the ``ccd/map`` reply)."""
+        if self.tile is not None:
+            raise ValueError("a tile worker holds one tile; the coordinator serves the map")
         return map_arrays(self.cfg, self.grid, self.map, self.logodds, self.truth)
 
     def to_npz(self) -> bytes:

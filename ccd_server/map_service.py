@@ -20,9 +20,21 @@ import numpy as np
 from .bus import AsyncInbox, Bus
 from .config import ScenarioConfig
 from .errors import MessageError
+from .geometry import Grid
 from .map_core import MapCore
-from .protocol import Keys, MapUpdate, SensorAnnouncement, WorldState, peek_reading_count
+from .protocol import (
+    Keys,
+    MapUpdate,
+    RobotDiscs,
+    SensorAnnouncement,
+    TileInfo,
+    Tiling,
+    WorldState,
+    encode_tile_sums,
+    peek_reading_count,
+)
 from .regions import DirtyRegion
+from .tiling import Tile, TileLayout
 
 log = logging.getLogger("ccd_server.service")
 
@@ -32,11 +44,18 @@ MAX_READINGS_PER_STEP = 50_000  # readings applied per event-loop step
 
 
 class MapService:
-    def __init__(self, cfg: ScenarioConfig, bus: Bus, *, with_baselines: bool = True) -> None:
+    """The whole map in one process, or with ``tile`` one worker of a tiled CCD: then it takes
+    readings from its tile's key, publishes its fixed-point sums and status for the coordinator
+    (``tiled_service``) instead of serving ``ccd/map`` and ``ccd/status``, and learns the robots
+    from the coordinator."""
+
+    def __init__(self, cfg: ScenarioConfig, bus: Bus, *, with_baselines: bool = True,
+                 tile: Tile | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.keys = Keys(cfg.network.prefix)
-        self.core = MapCore(cfg, with_baselines=with_baselines)
+        self.tile = tile
+        self.core = MapCore(cfg, with_baselines=with_baselines, tile=tile)
         self.map_listeners: list[Callable[[DirtyRegion], None]] = []
         self.robot_ids: Callable[[], list[str]] = lambda: []
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -46,6 +65,7 @@ class MapService:
         self._pending_update = DirtyRegion.none()
         self._tasks: list[asyncio.Task] = []
         self._update_pub = None
+        self._status_pub = None
         self._backlog: collections.deque = collections.deque()  # drained, not yet applied
         self._backlog_scheduled = False
         self._backlog_readings = 0
@@ -59,21 +79,55 @@ class MapService:
                                     on_overflow=self._overflow)
         self._control = AsyncInbox(self._loop, self._on_control)
         k = self.keys
-        self._update_pub = self.bus.publisher(k.ccd_map_updates, json_payload=True)
-        self.bus.subscribe(k.readings_all, self._on_readings_sample)
         self.bus.subscribe(k.sensors_all, lambda key, payload: self._control.push(("announce", payload)))
-        self.bus.subscribe(k.world_events_all, lambda key, payload: self._control.push(("world", None)))
         self.bus.liveliness_subscribe(
             k.nodes_all, lambda key, alive: self._control.push(("alive" if alive else "dead", k.last_segment(key))))
-        self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.core.to_npz), False))
-        self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(self._status_bytes), True))
+        if self.tile is None:
+            self._update_pub = self.bus.publisher(k.ccd_map_updates, json_payload=True)
+            self.bus.subscribe(k.readings_all, self._on_readings_sample)
+            self.bus.subscribe(k.world_events_all, lambda key, payload: self._control.push(("world", None)))
+            self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.core.to_npz), False))
+            self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(self._status_bytes), True))
+            announce_tiling(self.bus, k, untiled_message(self.core.grid))
+            publish = self._publish_loop
+        else:
+            tid = self.tile.id
+            self._update_pub = self.bus.publisher(k.tile_sums(tid))
+            self._status_pub = self.bus.publisher(k.tile_status(tid), json_payload=True)
+            self.bus.subscribe(k.tile_readings_all(tid), self._on_readings_sample)
+            self.bus.subscribe(k.ccd_robot_discs, lambda key, payload: self._control.push(("discs", payload)))
+            self.bus.queryable(k.tile_sums(tid), lambda key, params: (self._in_loop(self._all_sums), False))
+            self.bus.queryable(k.tile_status(tid), lambda key, params: (self._in_loop(self._status_bytes), True))
+            self.bus.token(k.tile_worker(tid))  # after the queryables: whoever sees it can ask
+            publish = self._publish_tile_loop
         self._tasks = [asyncio.create_task(self._expire_loop(), name="expire"),
-                       asyncio.create_task(self._publish_loop(), name="updates")]
+                       asyncio.create_task(publish(), name="updates")]
         # a CCD that starts after the nodes learns their placements by asking
         self._spawn_query(k.sensors_all)
-        self._spawn_world_refresh()
-        log.info("map service up: %d sensors configured, raster %s", len(self.core.sensors),
-                 self.core.grid.shape)
+        if self.tile is None:
+            self._spawn_world_refresh()
+        log.info("map service up: %d sensors configured, raster %s%s", len(self.core.sensors),
+                 self.core.grid.shape, "" if self.tile is None else
+                 f", tile {self.tile.id} {self.tile.region.as_list()} "
+                 f"({int(self.core.in_tile.sum())} sensors reach it)")
+
+    # ---- what the navigation service reads ------------------------------------------------------
+    @property
+    def grid(self):
+        return self.core.grid
+
+    @property
+    def version(self) -> int:
+        return self.core.version
+
+    def sets(self, region: DirtyRegion):
+        return self.core.map.sets(region)
+
+    def set_robot_discs(self, discs: np.ndarray) -> None:
+        self.core.set_robot_discs(discs)
+
+    def status(self):
+        return self.core.status(robots=self.robot_ids())
 
     async def stop(self) -> None:
         for t in self._tasks:
@@ -165,6 +219,13 @@ class MapService:
                 self._spawn_world_refresh()
             elif kind == "truth":
                 self.core.truth = arg
+            elif kind == "discs":
+                try:
+                    msg = RobotDiscs.from_bytes(arg)
+                except MessageError as err:
+                    log.warning("ignored malformed robot discs: %s", err)
+                    continue
+                self.core.set_robot_discs(np.asarray(msg.discs, dtype=np.float64).reshape(-1, 3))
 
     def _spawn_query(self, selector: str) -> None:
         async def run():
@@ -175,28 +236,10 @@ class MapService:
 
     def _spawn_world_refresh(self) -> None:
         """Simulation only: rasterise the nodes' world as ground truth for the map file."""
-        from sensor_nodes.world import parse_shape, rasterize_shapes
-
         grid = self.core.grid
 
-        def fetch():
-            replies = self.bus.get(self.keys.world_state_all, 2.0)
-            if not replies:
-                return None
-            try:
-                state = WorldState.from_bytes(replies[0][1])
-            except MessageError:
-                return None
-            shapes = []
-            for ob in state.obstacles:
-                try:
-                    shapes.append(parse_shape(ob["shape"]))
-                except (KeyError, ValueError, TypeError):  # a node sent a bad shape: skip it
-                    continue
-            return rasterize_shapes(grid, shapes)
-
         async def run():
-            truth = await self._loop.run_in_executor(None, fetch)
+            truth = await self._loop.run_in_executor(None, fetch_truth, self.bus, self.keys, grid)
             if truth is not None:
                 self._control.push(("truth", truth))
         asyncio.ensure_future(run())
@@ -214,12 +257,28 @@ class MapService:
             region, self._pending_update = self._pending_update, DirtyRegion.none()
             if region.is_empty:
                 continue
-            S = self.core.map.sets(region).S
-            msg = MapUpdate(map_version=self.core.version, region=region.as_list(),
-                            shape=list(self.core.grid.shape), resolution_m=self.core.grid.resolution_m,
-                            safe_u8_b64=base64.b64encode(np.round(S * 255).astype(np.uint8).tobytes()).decode(),
-                            stamp=time.time())
+            msg = map_update(self.core.version, region, self.core.grid, self.core.map.sets(region).S)
             self._update_pub.put(msg.to_bytes())
+
+    async def _publish_tile_loop(self) -> None:
+        """Tile worker: the sums of what changed (global coordinates) and the worker's status,
+        every ``ccd.tile_publish_interval_s``; the first round sends the whole tile."""
+        period = self.cfg.ccd.tile_publish_interval_s
+        self._pending_update = DirtyRegion.full(self.core.map.shape)
+        while True:
+            region, self._pending_update = self._pending_update, DirtyRegion.none()
+            if not region.is_empty:
+                self._update_pub.put(self._sums_bytes(region))
+            self._status_pub.put(self._status_bytes())
+            await asyncio.sleep(period)
+
+    def _sums_bytes(self, local: DirtyRegion) -> bytes:
+        m, o = self.core.map, self.tile.region
+        block = m._t.reshape(m.shape + (2,))[local.slices]
+        return encode_tile_sums(m.version, m.scale, local.shifted(o.row0, o.col0).as_list(), block)
+
+    def _all_sums(self) -> bytes:
+        return self._sums_bytes(DirtyRegion.full(self.core.map.shape))
 
     # ---- queryable helpers (called on Zenoh threads) --------------------------------------------
     def _status_bytes(self) -> bytes:
@@ -231,3 +290,50 @@ class MapService:
             return fn()
         fut = asyncio.run_coroutine_threadsafe(call(), self._loop)
         return fut.result(timeout=QUERY_REPLY_TIMEOUT_S)
+
+
+# ---- shared with the tiled CCD's coordinator (``tiled_service``) ---------------------------------
+
+
+def untiled_message(grid: Grid) -> Tiling:
+    return Tiling(spec="1x1", raster_shape=list(grid.shape), tiles=[], stamp=time.time())
+
+
+def tiling_message(grid: Grid, layout: TileLayout) -> Tiling:
+    return Tiling(spec=layout.spec, raster_shape=list(grid.shape),
+                  tiles=[TileInfo(id=t.id, region=t.region.as_list()) for t in layout.tiles],
+                  stamp=time.time())
+
+
+def announce_tiling(bus: Bus, keys: Keys, msg: Tiling) -> None:
+    """Tell the nodes where to publish: now (nodes already up) and on request (late nodes)."""
+    payload = msg.to_bytes()
+    bus.queryable(keys.ccd_tiling, lambda key, params: (payload, True))
+    bus.put(keys.ccd_tiling, payload, command=True)
+
+
+def map_update(version: int, region: DirtyRegion, grid: Grid, S: np.ndarray) -> MapUpdate:
+    return MapUpdate(map_version=version, region=region.as_list(), shape=list(grid.shape),
+                     resolution_m=grid.resolution_m,
+                     safe_u8_b64=base64.b64encode(np.round(S * 255).astype(np.uint8).tobytes()).decode(),
+                     stamp=time.time())
+
+
+def fetch_truth(bus: Bus, keys: Keys, grid: Grid) -> np.ndarray | None:
+    """Simulation only: the first node's world, rasterised (the map file's ground truth)."""
+    from sensor_nodes.world import parse_shape, rasterize_shapes
+
+    replies = bus.get(keys.world_state_all, 2.0)
+    if not replies:
+        return None
+    try:
+        state = WorldState.from_bytes(replies[0][1])
+    except MessageError:
+        return None
+    shapes = []
+    for ob in state.obstacles:
+        try:
+            shapes.append(parse_shape(ob["shape"]))
+        except (KeyError, ValueError, TypeError):  # a node sent a bad shape: skip it
+            continue
+    return rasterize_shapes(grid, shapes)

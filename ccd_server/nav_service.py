@@ -15,7 +15,6 @@ import time
 from .bus import AsyncInbox, Bus
 from .config import ScenarioConfig
 from .errors import MessageError
-from .map_service import MapService
 from .navigation import Navigator
 from .protocol import Goal, Keys, Pose
 from .regions import DirtyRegion
@@ -26,13 +25,15 @@ TICK_S = 0.01
 
 
 class NavService:
-    def __init__(self, cfg: ScenarioConfig, bus: Bus, maps: MapService) -> None:
+    def __init__(self, cfg: ScenarioConfig, bus: Bus, maps) -> None:
+        """``maps``: a ``MapService`` or a tiled CCD's ``TiledMapService`` (``grid``, ``version``,
+        ``sets(region)``, ``set_robot_discs``, ``map_listeners``, ``robot_ids``)."""
         self.cfg = cfg
         self.bus = bus
         self.maps = maps
         self.keys = Keys(cfg.network.prefix)
-        self.nav = Navigator(cfg, maps.core.grid)
-        self._dirty = DirtyRegion.full(maps.core.grid.shape)
+        self.nav = Navigator(cfg, maps.grid)
+        self._dirty = DirtyRegion.full(maps.grid.shape)
         self._pubs: dict[str, object] = {}
         self._task: asyncio.Task | None = None
         self.malformed = 0
@@ -73,7 +74,7 @@ class NavService:
                         self.nav.set_goal(rid, goal)
                     except ValueError as err:  # a well-formed goal we cannot plan to: say so
                         log.warning("robot %s: goal refused: %s", rid, err)
-                        msg = self.nav.refuse_goal(rid, str(err), time.time(), self.maps.core.version)
+                        msg = self.nav.refuse_goal(rid, str(err), time.time(), self.maps.version)
                         self._publisher(rid).put(msg.to_bytes())
                         continue
                     log.info("robot %s: new goal %s", rid, self.nav.robots[rid].goal_xy)
@@ -81,12 +82,12 @@ class NavService:
                 self.malformed += 1
                 log.warning("ignored %s message on %s: %s", kind, key, err)
         if poses_changed:
-            self.maps.core.set_robot_discs(self.nav.robot_discs())
+            self.maps.set_robot_discs(self.nav.robot_discs())
 
     def _sync_map(self) -> None:
         region, self._dirty = self._dirty, DirtyRegion.none()
         if not region.is_empty:
-            sets = self.maps.core.map.sets(region)
+            sets = self.maps.sets(region)
             self.nav.map_changed(region, sets.S, sets.U)
 
     def _publisher(self, rid: str):
@@ -99,7 +100,7 @@ class NavService:
             await asyncio.sleep(TICK_S)
             self._sync_map()
             now = time.time()
-            for rid, msg in self.nav.due(now, self.maps.core.version):
+            for rid, msg in self.nav.due(now, self.maps.version):
                 self._publisher(rid).put(msg.to_bytes())
                 if msg.reason != "refresh":
                     log.info("robot %s: plan %d (%s) %d waypoints cost %.3f", rid, msg.plan_id,

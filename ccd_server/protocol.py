@@ -56,6 +56,12 @@ class Keys:
         self.robot_pose_all = f"{p}/robots/*/pose"
         self.robot_goal_all = f"{p}/robots/*/goal"
         self.robot_path_all = f"{p}/robots/*/path"
+        # the CCD's routing request to the nodes, and the tiled CCD's internal keys
+        self.ccd_tiling = f"{p}/ccd/tiling"
+        self.ccd_robot_discs = f"{p}/ccd/robot_discs"
+        self.tile_sums_all = f"{p}/ccd/tiles/*/sums"
+        self.tile_status_all = f"{p}/ccd/tiles/*/status"
+        self.tile_workers_all = f"{p}/ccd/workers/*"
 
     @staticmethod
     def _check(kind: str, ident: str) -> str:
@@ -86,6 +92,29 @@ class Keys:
 
     def robot_path(self, robot_id: str) -> str:
         return f"{self.prefix}/robots/{self._check('robot', robot_id)}/path"
+
+    def tile_readings(self, tile_id: str, node_id: str) -> str:
+        return f"{self.prefix}/tiles/{self._check('tile', tile_id)}/readings/{self._check('node', node_id)}"
+
+    def tile_readings_all(self, tile_id: str) -> str:
+        return f"{self.prefix}/tiles/{self._check('tile', tile_id)}/readings/*"
+
+    def tile_sums(self, tile_id: str) -> str:
+        return f"{self.prefix}/ccd/tiles/{self._check('tile', tile_id)}/sums"
+
+    def tile_status(self, tile_id: str) -> str:
+        return f"{self.prefix}/ccd/tiles/{self._check('tile', tile_id)}/status"
+
+    def tile_worker(self, tile_id: str) -> str:
+        return f"{self.prefix}/ccd/workers/{self._check('tile', tile_id)}"
+
+    def tile_of(self, key: str) -> str:
+        """The tile id in ``prefix/ccd/tiles/{id}/...`` keys."""
+        parts = str(key).split("/")
+        n = len(self.prefix.split("/"))
+        if len(parts) < n + 4 or parts[n:n + 2] != ["ccd", "tiles"]:
+            raise MessageError(f"not a tile key: {key}")
+        return parts[n + 2]
 
     def last_segment(self, key: str) -> str:
         """The id in ``prefix/kind/{id}`` keys."""
@@ -160,6 +189,45 @@ def peek_reading_count(payload: bytes | bytearray | memoryview) -> int | None:
         return None
     magic, _v, _f, _r, count = _HEADER.unpack_from(buf, 0)
     return int(count) if magic == READINGS_MAGIC else None
+
+
+# --------------------------------------------------------------------------------------------
+# Tile sums: a tiled CCD worker's fixed-point map evidence, binary
+# --------------------------------------------------------------------------------------------
+
+TILE_SUMS_MAGIC = b"WSNT"
+_TILE_HEADER = struct.Struct("<4sBBHQdIIII")  # magic, version, flags, reserved, map version,
+TILE_SUMS_HEADER_SIZE = _TILE_HEADER.size      # scale, row0, row1, col0, col1 (global raster)
+
+
+def encode_tile_sums(map_version: int, scale: float, region, sums: np.ndarray) -> bytes:
+    """A rectangle of a tile's fixed-point sums: ``sums`` is int64 of shape (rows, cols, 2)
+    (transformed empty and occupied evidence times ``scale``), ``region`` its place in the
+    global raster ``[row0, row1, col0, col1]``."""
+    r0, r1, c0, c1 = (int(v) for v in region)
+    arr = np.ascontiguousarray(sums, dtype="<i8")
+    if arr.shape != (r1 - r0, c1 - c0, 2):
+        raise ValueError(f"sums of shape {arr.shape} do not fit region {[r0, r1, c0, c1]}")
+    return _TILE_HEADER.pack(TILE_SUMS_MAGIC, PROTOCOL_VERSION, 0, 0, int(map_version), float(scale),
+                             r0, r1, c0, c1) + arr.tobytes()
+
+
+def decode_tile_sums(payload: bytes | bytearray | memoryview) -> tuple[int, float, list[int], np.ndarray]:
+    """``(map_version, scale, region, sums (rows, cols, 2) int64)``; ``MessageError`` if malformed."""
+    buf = memoryview(payload)
+    if len(buf) < TILE_SUMS_HEADER_SIZE:
+        raise MessageError(f"tile sums payload of {len(buf)} bytes is shorter than its header")
+    magic, version, _f, _r, map_version, scale, r0, r1, c0, c1 = _TILE_HEADER.unpack_from(buf, 0)
+    if magic != TILE_SUMS_MAGIC or version != PROTOCOL_VERSION:
+        raise MessageError("tile sums payload has a wrong magic or version")
+    if r1 < r0 or c1 < c0 or not (scale > 0 and np.isfinite(scale)):
+        raise MessageError("tile sums header is inconsistent")
+    count = (r1 - r0) * (c1 - c0) * 2
+    if len(buf) != TILE_SUMS_HEADER_SIZE + 8 * count:
+        raise MessageError(f"tile sums payload is {len(buf)} bytes, header says "
+                           f"{TILE_SUMS_HEADER_SIZE + 8 * count}")
+    sums = np.frombuffer(buf, dtype="<i8", count=count, offset=TILE_SUMS_HEADER_SIZE)
+    return int(map_version), float(scale), [r0, r1, c0, c1], sums.reshape(r1 - r0, c1 - c0, 2).copy()
 
 
 # --------------------------------------------------------------------------------------------
@@ -248,6 +316,9 @@ class CcdStatus(Message):
     a known robot's footprint explains: not applied, the sensor's earlier evidence is held
     (a robot must not block itself).
     ``readings_lost`` never arrived: they are inferred from gaps in per-sensor sequence numbers.
+    A tiled CCD (``run --tiles``) lists its workers in ``tiles`` and sums their counters here;
+    a reading of a sensor whose cone crosses a tile border reaches, and is counted by, each
+    tile it concerns.
     """
 
     map_version: int
@@ -265,6 +336,52 @@ class CcdStatus(Message):
     uptime_s: float
     robots: list[str] = Field(default_factory=list)
     rejected_reasons: dict[str, int] = Field(default_factory=dict)
+    tiles: list[TileSummary] = Field(default_factory=list)
+
+
+class TileInfo(Message):
+    """One tile of a tiled CCD: ``region`` is ``[row0, row1, col0, col1]`` of the global raster."""
+
+    id: str = Field(pattern=NODE_ID_PATTERN)
+    region: list[int] = Field(min_length=4, max_length=4)
+
+
+class Tiling(Message):
+    """``{prefix}/ccd/tiling`` (published at CCD start, and queryable): where nodes publish.
+
+    With no ``tiles`` (a single-process CCD) nodes publish on ``{prefix}/readings/{node_id}``.
+    Otherwise each sensor's readings go to every tile its cone's bounding box meets, on
+    ``{prefix}/tiles/{tile_id}/readings/{node_id}``; ``raster_shape`` lets a node check that it
+    runs the CCD's scenario.
+    """
+
+    spec: str
+    raster_shape: list[int] = Field(min_length=2, max_length=2)
+    tiles: list[TileInfo] = Field(default_factory=list)
+    stamp: float
+
+
+class RobotDiscs(Message):
+    """``{prefix}/ccd/robot_discs``, tiled CCD coordinator -> its workers: the robots the map's
+    echo filter must know, ``[x, y, radius]`` in metres."""
+
+    discs: list[tuple[float, float, float]]
+    stamp: float
+
+
+class TileSummary(Message):
+    """One tile worker's accounting inside a tiled CCD's ``CcdStatus``."""
+
+    id: str
+    alive: bool
+    map_version: int
+    readings_received: int
+    readings_applied: int
+    readings_filtered: int
+    readings_rejected: int
+    readings_dropped: int
+    readings_lost: int
+    readings_pending: int
 
 
 class MapUpdate(Message):
@@ -332,6 +449,8 @@ JSON_MESSAGES: dict[str, type[Message]] = {
     "WorldState": WorldState,
     "CcdStatus": CcdStatus,
     "MapUpdate": MapUpdate,
+    "Tiling": Tiling,
+    "RobotDiscs": RobotDiscs,
     "Pose": Pose,
     "Goal": Goal,
     "PathMsg": PathMsg,

@@ -52,5 +52,17 @@ class DirtyRegion:
         return DirtyRegion(max(0, self.row0 - margin), min(shape[0], self.row1 + margin),
                            max(0, self.col0 - margin), min(shape[1], self.col1 + margin))
 
+    def intersection(self, other: "DirtyRegion") -> "DirtyRegion":
+        """The points in both (empty if they do not overlap)."""
+        out = DirtyRegion(max(self.row0, other.row0), min(self.row1, other.row1),
+                          max(self.col0, other.col0), min(self.col1, other.col1))
+        return DirtyRegion.none() if out.is_empty else out
+
+    def shifted(self, rows: int, cols: int) -> "DirtyRegion":
+        """Moved by (rows, cols): between a tile's local and the raster's global coordinates."""
+        if self.is_empty:
+            return self
+        return DirtyRegion(self.row0 + rows, self.row1 + rows, self.col0 + cols, self.col1 + cols)
+
     def as_list(self) -> list[int]:
         return [self.row0, self.row1, self.col0, self.col1]

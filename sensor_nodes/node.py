@@ -21,8 +21,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ccd_server.bus import Bus
+from ccd_server.cones import ConeFootprints
 from ccd_server.config import ScenarioConfig
-from ccd_server.errors import MessageError
+from ccd_server.errors import WsnError
 from ccd_server.geometry import Grid, SensorArray, scenario_sensors
 from ccd_server.protocol import (
     Keys,
@@ -31,9 +32,11 @@ from ccd_server.protocol import (
     SensorInfo,
     WorldCommand,
     WorldEvent,
+    Tiling,
     WorldState,
     encode_readings,
 )
+from ccd_server.tiling import TileLayout, TileRouting
 
 from .sonar import SonarSimulator
 from .world import World
@@ -96,6 +99,10 @@ class SensorNode:
         self._world_lock = threading.Lock()
         self._publisher = None
         self._events_pub = None
+        # the CCD's routing (protocol.Tiling): None = one process, else per tile
+        # (tile id, which hosted sensors reach it (bool per sensor), publisher)
+        self._routes: list[tuple[str, np.ndarray, object]] | None = None
+        self._footprints = None
 
     # ---- wiring -----------------------------------------------------------------------------
     def announcement(self) -> SensorAnnouncement:
@@ -115,12 +122,43 @@ class SensorNode:
         self.bus.queryable(k.world_state(self.node_id), self._world_state_reply)
         self.bus.subscribe(k.world_commands, lambda key, payload: self._inbox.put(("cmd", payload)))
         self.bus.subscribe(k.robot_pose_all, lambda key, payload: self._inbox.put(("pose", key, payload)))
+        self.bus.subscribe(k.ccd_tiling, lambda key, payload: self._inbox.put(("tiling", payload)))
         self._publisher = self.bus.publisher(k.readings(self.node_id))
         self._events_pub = self.bus.publisher(k.world_events(self.node_id), json_payload=True, command=True)
         self.bus.put(k.sensors(self.node_id), self.announcement().to_bytes())
         self.bus.token(k.node_token(self.node_id))
         log.info("%s: hosting %d sensors, publishing on %s", self.node_id, len(self.sensors),
                  k.readings(self.node_id))
+        # a CCD already up says how it wants the readings routed (a later one announces it)
+        threading.Thread(target=self._ask_tiling, name="ask-tiling", daemon=True).start()
+
+    def _ask_tiling(self) -> None:
+        for _key, payload in self.bus.get(self.keys.ccd_tiling, 2.0)[:1]:
+            self._inbox.put(("tiling", payload))
+
+    def _set_tiling(self, msg: Tiling) -> None:
+        """Route readings as the CCD asks: every sensor to each tile its cone reaches."""
+        if list(msg.raster_shape) != list(self.grid.shape):
+            log.error("%s: the CCD's raster is %s but this node's scenario has %s: readings keep "
+                      "their untiled key (is the CCD running another scenario?)", self.node_id,
+                      msg.raster_shape, list(self.grid.shape))
+            self._routes = None
+            return
+        if not msg.tiles:
+            if self._routes is not None:
+                log.info("%s: the CCD is one process: publishing on %s", self.node_id,
+                         self.keys.readings(self.node_id))
+            self._routes = None
+            return
+        layout = TileLayout.from_message(msg.spec, [(t.id, t.region) for t in msg.tiles])
+        if self._footprints is None:
+            self._footprints = ConeFootprints.of(self.grid, self.sensors, self.cfg.sensor_model,
+                                                 count_cover=False)
+        routing = TileRouting(layout, self._footprints.bbox)
+        self._routes = [(t.id, routing.member[:, k].copy(), self.bus.publisher(self.keys.tile_readings(t.id, self.node_id)))
+                        for k, t in enumerate(layout.tiles)]
+        log.info("%s: the CCD runs %s tiles: publishing per tile (%.2f deliveries per sensor)",
+                 self.node_id, layout.spec, routing.duplication)
 
     def _world_state_reply(self, key: str, params: str):
         with self._world_lock:
@@ -140,7 +178,9 @@ class SensorNode:
             except queue.Empty:
                 return
             try:
-                if item[0] == "cmd":
+                if item[0] == "tiling":
+                    self._set_tiling(Tiling.from_bytes(item[1]))
+                elif item[0] == "cmd":
                     cmd = WorldCommand.from_bytes(item[1])
                     with self._world_lock:
                         if cmd.op == "add":
@@ -154,7 +194,7 @@ class SensorNode:
                     rid = self.keys.robot_of(key)
                     with self._world_lock:
                         self.world.set_robot(rid, pose.x, pose.y, self.cfg.robot.radius_m)
-            except MessageError as err:
+            except (WsnError, ValueError) as err:  # a bad command, pose or tiling from a peer
                 self.counters.commands_malformed += 1
                 log.warning("%s: ignored malformed message: %s", self.node_id, err)
 
@@ -179,10 +219,14 @@ class SensorNode:
         self.seq[sent] += 1
         ranges = readings.ranges[sent]
         stamps = np.full(sent.size, now)
-        for start in range(0, sent.size, self.batch_size):
-            sl = slice(start, start + self.batch_size)
-            self._publisher.put(encode_readings(ids[sl], seqs[sl], stamps[sl], ranges[sl]))
-            self.counters.batches_sent += 1
+        routes = [(None, None, self._publisher)] if self._routes is None else self._routes
+        for _tile, member, pub in routes:
+            sel = slice(None) if member is None else member[sent]
+            t_ids, t_seqs, t_stamps, t_ranges = ids[sel], seqs[sel], stamps[sel], ranges[sel]
+            for start in range(0, t_ids.size, self.batch_size):
+                sl = slice(start, start + self.batch_size)
+                pub.put(encode_readings(t_ids[sl], t_seqs[sl], t_stamps[sl], t_ranges[sl]))
+                self.counters.batches_sent += 1
         self.counters.readings_sent += int(sent.size)
         self.counters.rounds += 1
         return int(sent.size)

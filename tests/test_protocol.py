@@ -33,7 +33,9 @@ from ccd_server.protocol import (
     SensorAnnouncement,
     WorldCommand,
     decode_readings,
+    decode_tile_sums,
     encode_readings,
+    encode_tile_sums,
     json_schemas,
     peek_reading_count,
 )
@@ -153,6 +155,9 @@ SAMPLES = {
                   "readings_received": 0, "readings_applied": 0, "readings_filtered": 0,
                   "readings_rejected": 0, "readings_dropped": 0, "readings_lost": 0,
                   "readings_pending": 0, "batches_malformed": 0, "uptime_s": 0.0},
+    "Tiling": {"spec": "2x1", "raster_shape": [200, 200], "stamp": 1.0,
+               "tiles": [{"id": "r0c0", "region": [0, 200, 0, 100]}, {"id": "r0c1", "region": [0, 200, 100, 200]}]},
+    "RobotDiscs": {"discs": [[1.0, 2.0, 0.08]], "stamp": 1.0},
 }
 
 
@@ -389,3 +394,28 @@ def test_example_follows_a_plan_from_a_fake_ccd(endpoint, net):
     # 20 Hz poses: 0.7 m at 1 m/s is about 14 poses while moving
     moving = [p for p in poses if (p.x, p.y) != start and (p.x, p.y) != goal]
     assert 10 <= len(moving) <= 16
+
+
+def test_tile_sums_round_trip_and_refusals():
+    sums = np.arange(2 * 3 * 2, dtype=np.int64).reshape(2, 3, 2) * (2**40)
+    payload = encode_tile_sums(7, 2.0**50, [10, 12, 20, 23], sums)
+    version, scale, region, back = decode_tile_sums(payload)
+    assert (version, scale, region) == (7, 2.0**50, [10, 12, 20, 23])
+    np.testing.assert_array_equal(back, sums)
+    with pytest.raises(ValueError):
+        encode_tile_sums(1, 1.0, [0, 1, 0, 1], sums)
+    for bad in (b"", payload[:10], b"XXXX" + payload[4:], payload[:-8], payload + b"\0" * 8):
+        with pytest.raises(MessageError):
+            decode_tile_sums(bad)
+
+
+def test_tile_keys():
+    k = Keys("site/a")
+    assert k.tile_readings("r0c1", "node3") == "site/a/tiles/r0c1/readings/node3"
+    assert k.tile_readings_all("r0c1") == "site/a/tiles/r0c1/readings/*"
+    assert k.tile_of(k.tile_sums("r1c0")) == "r1c0"
+    assert k.tile_of(k.tile_status("r1c0")) == "r1c0"
+    with pytest.raises(MessageError):
+        k.tile_of("site/a/robots/x/pose")
+    with pytest.raises(ValueError):
+        k.tile_sums("bad/id")
