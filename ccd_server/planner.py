@@ -35,10 +35,15 @@ above rounding, which is exactly the order exact-arithmetic D* Lite uses. When a
 a smaller weight, ``h_weight`` is lowered and every queued key is recomputed (``km`` restarts
 at 0); the same re-keying runs when ``km`` grows large, to keep rounding small.
 
-The priority queue is a binary heap with lazy deletion: an entry is live only while its point
-is queued with exactly that key; the heap is compacted when it fills up. All hot loops are
-the numba ``@njit(cache=True)`` kernels below (state lives in flat numpy arrays owned by the
-planner); the Python layer only validates and packages results.
+The priority queue is an indexed binary heap: each queued point has exactly one slot, holding
+its key, and the planner knows every point's slot, so a key changes in place (sift up or down)
+and a point that turns consistent leaves at once; the heap never holds more slots than points.
+The state lives on the raster padded by one never-passable point on each side, in flat numpy
+arrays owned by the planner; a lethal point stores weight inf, so neighbour loops need neither
+bounds checks nor a separate lethal lookup. A point that turns lethal has no edges, so no rhs
+depends on its g: :meth:`IncrementalPlanner.update` sets its g and rhs to inf at once (it is
+consistent, and the search does not have to expand it). All hot loops are the numba
+``@njit(cache=True)`` kernels below; the Python layer only validates and packages results.
 
 Waypoints (:func:`waypoints`): the raster path is cut at its turning points, then turning points
 are dropped greedily (string pulling) from the current anchor a: turning point ``t_k`` is dropped
@@ -187,263 +192,392 @@ def _heap_pop(heap, size):
     return size
 
 
-@njit(cache=True)
-def _live(heap, i, inq, k1s, k2s):
-    n = int(heap[i, 2])
-    return inq[n] == 1 and k1s[n] == heap[i, 0] and k2s[n] == heap[i, 1]
-
-
-@njit(cache=True)
-def _rebuild(heap, size, inq, k1s, k2s):
-    """Keep only live entries and re-heapify; returns the new size."""
-    m = 0
-    for i in range(size):
-        if _live(heap, i, inq, k1s, k2s):
-            for k in range(3):
-                heap[m, k] = heap[i, k]
-            m += 1
-    for i in range(m // 2 - 1, -1, -1):
-        _sift_down(heap, i, m)
-    return m
-
-
-@njit(cache=True)
-def _queue_put(heap, ist, inq, k1s, k2s, node, k1, k2):
-    """Queue ``node`` with key (k1, k2) (insert or update). ist[0] is the heap size."""
-    if inq[node] == 1 and k1s[node] == k1 and k2s[node] == k2:
-        return heap
-    inq[node] = 1
-    k1s[node] = k1
-    k2s[node] = k2
-    size = ist[0]
-    if size >= heap.shape[0]:  # full: drop dead entries first, grow only if still crowded
-        size = _rebuild(heap, size, inq, k1s, k2s)
-        if size > heap.shape[0] // 2:
-            bigger = np.empty((2 * heap.shape[0], 3))
-            bigger[:size] = heap[:size]
-            heap = bigger
-    heap = _heap_push(heap, size, k1, k2, node)
-    ist[0] = size + 1
-    return heap
-
-
 # ---- D* Lite -------------------------------------------------------------------------------
-# ist: [heap size, start, goal, rows, cols]   fst: [km, h scale (res * h_weight), res]
+# The planner's state lives on the raster padded by one point on every side (``cp = cols + 2``
+# points per row; padded flat index ``(r + 1) * cp + c + 1``). The border points are never
+# passable, so neighbour loops need no bounds checks. ``wl`` is the weight of a passable point and
+# inf at a lethal or border point: an edge touching a lethal point costs inf by itself.
+# The priority queue is an indexed binary heap (``hk1``, ``hk2``, ``hn``: keys and point of each
+# slot; ``pos``: a point's slot or -1): every queued point is in it exactly once, with its key.
+# ist: [heap size, start, goal, rows, cols, cp]   fst: [km, h scale (res * h_weight), res]
 
 
 @njit(cache=True)
-def _update_vertex(u, g, rhs, k1s, k2s, inq, heap, ist, fst):
-    if g[u] != rhs[u]:
-        m = min(g[u], rhs[u])
-        k1 = m + _octile(ist[1], u, ist[4], fst[1]) + fst[0]
-        heap = _queue_put(heap, ist, inq, k1s, k2s, u, k1, m)
+def _hp_up(hk1, hk2, hn, pos, i):
+    """Move slot i towards the root until its parent's key is not larger."""
+    k1 = hk1[i]
+    k2 = hk2[i]
+    n = hn[i]
+    while i > 0:
+        p = (i - 1) >> 1
+        p1 = hk1[p]
+        if k1 < p1 or (k1 == p1 and k2 < hk2[p]):
+            hk1[i] = p1
+            hk2[i] = hk2[p]
+            hn[i] = hn[p]
+            pos[hn[i]] = i
+            i = p
+        else:
+            break
+    hk1[i] = k1
+    hk2[i] = k2
+    hn[i] = n
+    pos[n] = i
+
+
+@njit(cache=True)
+def _hp_down(hk1, hk2, hn, pos, i, size):
+    """Move slot i towards the leaves until no child's key is smaller."""
+    k1 = hk1[i]
+    k2 = hk2[i]
+    n = hn[i]
+    while True:
+        m = 2 * i + 1
+        if m >= size:
+            break
+        m1 = hk1[m]
+        m2 = hk2[m]
+        if m + 1 < size:
+            r1 = hk1[m + 1]
+            if r1 < m1 or (r1 == m1 and hk2[m + 1] < m2):
+                m += 1
+                m1 = r1
+                m2 = hk2[m]
+        if m1 < k1 or (m1 == k1 and m2 < k2):
+            hk1[i] = m1
+            hk2[i] = m2
+            hn[i] = hn[m]
+            pos[hn[i]] = i
+            i = m
+        else:
+            break
+    hk1[i] = k1
+    hk2[i] = k2
+    hn[i] = n
+    pos[n] = i
+
+
+@njit(cache=True)
+def _q_set(hk1, hk2, hn, pos, ist, u, k1, k2):
+    """Queue point u with key (k1, k2): insert, or move it to its new key."""
+    i = pos[u]
+    if i < 0:
+        i = ist[0]
+        ist[0] = i + 1
+        hk1[i] = k1
+        hk2[i] = k2
+        hn[i] = u
+        _hp_up(hk1, hk2, hn, pos, i)
+        return
+    o1 = hk1[i]
+    o2 = hk2[i]
+    if k1 == o1 and k2 == o2:
+        return
+    hk1[i] = k1
+    hk2[i] = k2
+    if k1 < o1 or (k1 == o1 and k2 < o2):
+        _hp_up(hk1, hk2, hn, pos, i)
     else:
-        inq[u] = 0
-    return heap
+        _hp_down(hk1, hk2, hn, pos, i, ist[0])
 
 
 @njit(cache=True)
-def _best_rhs(u, g, w, lethal, rows, cols, res):
-    ru = u // cols
-    cu = u % cols
+def _q_remove(hk1, hk2, hn, pos, ist, u):
+    """Take point u (queued) out of the queue."""
+    i = pos[u]
+    pos[u] = -1
+    size = ist[0] - 1
+    ist[0] = size
+    if i == size:
+        return
+    hk1[i] = hk1[size]
+    hk2[i] = hk2[size]
+    hn[i] = hn[size]
+    pos[hn[i]] = i
+    if i > 0:
+        p = (i - 1) >> 1
+        if hk1[i] < hk1[p] or (hk1[i] == hk1[p] and hk2[i] < hk2[p]):
+            _hp_up(hk1, hk2, hn, pos, i)
+            return
+    _hp_down(hk1, hk2, hn, pos, i, size)
+
+
+@njit(cache=True)
+def _h_start(ist, fst, r, c):
+    """Octile heuristic between padded (r, c) and the start."""
+    cp = ist[5]
+    s = ist[1]
+    rs = s // cp
+    dr = abs(r - rs)
+    dc = abs(c - (s - rs * cp))
+    if dr < dc:
+        return fst[1] * (dc + 0.41421356237309515 * dr)
+    return fst[1] * (dr + 0.41421356237309515 * dc)
+
+
+@njit(cache=True)
+def _update_vertex(u, r, c, g, rhs, hk1, hk2, hn, pos, ist, fst):
+    """Queue u (padded (r, c)) with its key if inconsistent, take it out if consistent."""
+    gu = g[u]
+    ru = rhs[u]
+    if gu != ru:
+        m = min(gu, ru)
+        _q_set(hk1, hk2, hn, pos, ist, u, m + _h_start(ist, fst, r, c) + fst[0], m)
+    elif pos[u] >= 0:
+        _q_remove(hk1, hk2, hn, pos, ist, u)
+
+
+@njit(cache=True)
+def _best_rhs(u, g, wl, cp, res):
+    """min over neighbours v of c(u, v) + g(v) (inf for a lethal u)."""
+    wu = wl[u]
     best = np.inf
-    if lethal[u]:
+    if wu == np.inf:
         return best
+    rd = res * 1.4142135623730951
     for d in range(8):
-        rv = ru + _DR[d]
-        cv = cu + _DC[d]
-        if rv < 0 or rv >= rows or cv < 0 or cv >= cols:
+        v = u + _DR[d] * cp + _DC[d]
+        wv = wl[v]
+        if wv == np.inf:
             continue
-        v = rv * cols + cv
-        if g[v] == np.inf:
+        gv = g[v]
+        if gv == np.inf:
             continue
-        c = _edge_cost(ru, cu, rv, cv, w, lethal, cols, res)
-        if c + g[v] < best:
-            best = c + g[v]
+        if d & 1:  # diagonal: both side points must be passable
+            if wl[u + _DR[d] * cp] == np.inf or wl[u + _DC[d]] == np.inf:
+                continue
+            x = rd * (wu + wv) * 0.5 + gv
+        else:
+            x = res * (wu + wv) * 0.5 + gv
+        if x < best:
+            best = x
     return best
 
 
 @njit(cache=True)
-def _dsl_init(g, rhs, k1s, k2s, inq, heap, ist, fst):
+def _dsl_init(g, rhs, hk1, hk2, hn, pos, ist, fst):
+    """Forget every g, rhs and queue entry; queue the goal."""
     g[:] = np.inf
     rhs[:] = np.inf
-    inq[:] = 0
+    pos[:] = -1
     ist[0] = 0
     fst[0] = 0.0
     goal = ist[2]
+    cp = ist[5]
     rhs[goal] = 0.0
-    return _update_vertex(goal, g, rhs, k1s, k2s, inq, heap, ist, fst)
+    _update_vertex(goal, goal // cp, goal % cp, g, rhs, hk1, hk2, hn, pos, ist, fst)
 
 
 @njit(cache=True)
-def _dsl_touch(changed, g, rhs, k1s, k2s, inq, heap, ist, fst, w, lethal, mark):
-    """Costs changed at ``changed``: fix rhs of the points whose edges changed, queue them."""
-    rows = ist[3]
-    cols = ist[4]
-    goal = ist[2]
-    res = fst[2]
-    touched = np.empty(9 * len(changed), dtype=np.int64)
-    n = 0
-    for p in changed:
-        rp = p // cols
-        cp = p % cols
-        for d in range(-1, 8):
-            if d < 0:
-                r = rp
-                c = cp
-            else:
-                r = rp + _DR[d]
-                c = cp + _DC[d]
-            if r < 0 or r >= rows or c < 0 or c >= cols:
-                continue
-            u = r * cols + c
-            if mark[u] == 0:
-                mark[u] = 1
-                touched[n] = u
-                n += 1
-    for i in range(n):
-        u = touched[i]
-        mark[u] = 0
-        if u != goal:
-            rhs[u] = _best_rhs(u, g, w, lethal, rows, cols, res)
-        heap = _update_vertex(u, g, rhs, k1s, k2s, inq, heap, ist, fst)
-    return heap
-
-
-@njit(cache=True)
-def _dsl_rekey(g, rhs, k1s, k2s, inq, heap, ist, fst):
+def _dsl_rekey(g, rhs, hk1, hk2, hn, pos, ist, fst):
     """Recompute every queued key with the current start and heuristic (km back to 0)."""
     fst[0] = 0.0
-    size = 0
-    cols = ist[4]
-    for u in range(len(inq)):
-        if inq[u] == 1:
-            m = min(g[u], rhs[u])
-            k1s[u] = m + _octile(ist[1], u, cols, fst[1])
-            k2s[u] = m
-            if size >= heap.shape[0]:
-                bigger = np.empty((2 * heap.shape[0], 3))
-                bigger[:size] = heap[:size]
-                heap = bigger
-            heap[size, 0] = k1s[u]
-            heap[size, 1] = m
-            heap[size, 2] = u
-            size += 1
+    cp = ist[5]
+    size = ist[0]
+    for i in range(size):
+        u = hn[i]
+        m = min(g[u], rhs[u])
+        r = u // cp
+        hk1[i] = m + _h_start(ist, fst, r, u - r * cp)
+        hk2[i] = m
     for i in range(size // 2 - 1, -1, -1):
-        _sift_down(heap, i, size)
-    ist[0] = size
-    return heap
+        _hp_down(hk1, hk2, hn, pos, i, size)
 
 
 @njit(cache=True)
-def _dsl_compute(g, rhs, k1s, k2s, inq, heap, ist, fst, w, lethal):
-    """ComputeShortestPath (optimised D* Lite). Returns (heap, points expanded)."""
+def _dsl_touch(changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos, ist, fst, wl, leth, mark):
+    """Costs changed at ``changed`` (unpadded flat indices into ``weight``, ``lethal``).
+
+    Validates first (nothing is written when it fails), then copies the new costs and, when
+    ``repair``, recomputes rhs of every point whose edges changed (the 3 x 3 neighbourhood of
+    each changed point) and queues the inconsistent ones. Returns (status, lowest new weight):
+    status 0 ok, 1 an index outside the raster, 2 a weight not finite and > 0.
+    """
     rows = ist[3]
     cols = ist[4]
+    cp = ist[5]
     goal = ist[2]
     res = fst[2]
-    expanded = 0
-    while True:
-        while ist[0] > 0 and not _live(heap, 0, inq, k1s, k2s):
-            ist[0] = _heap_pop(heap, ist[0])
-        start = ist[1]
-        ms = min(g[start], rhs[start])
-        ks1 = ms + fst[0]  # h(start, start) = 0
-        if ist[0] == 0:
-            break
-        t1 = heap[0, 0]
-        t2 = heap[0, 1]
-        if not (t1 < ks1 or (t1 == ks1 and t2 < ms) or rhs[start] > g[start]):
-            break
-        u = int(heap[0, 2])
-        mu = min(g[u], rhs[u])
-        n1 = mu + _octile(start, u, cols, fst[1]) + fst[0]
-        if t1 < n1 or (t1 == n1 and t2 < mu):
-            ist[0] = _heap_pop(heap, ist[0])
-            inq[u] = 0
-            heap = _queue_put(heap, ist, inq, k1s, k2s, u, n1, mu)
+    n = rows * cols
+    lowest = np.inf
+    for p in changed:
+        if p < 0 or p >= n:
+            return 1, lowest
+        x = weight[p]
+        if not (x > 0.0 and x < np.inf):
+            return 2, lowest
+        if x < lowest:
+            lowest = x
+    for p in changed:
+        r = p // cols
+        q = (r + 1) * cp + p - r * cols + 1
+        leth[q] = lethal[p]
+        wl[q] = np.inf if lethal[p] else weight[p]
+    if not repair:
+        return 0, lowest
+    touched = np.empty(9 * len(changed), dtype=np.int64)
+    k = 0
+    for p in changed:
+        r = p // cols
+        q = (r + 1) * cp + p - r * cols + 1
+        for dr in range(-cp, 2 * cp, cp):
+            for dc in range(-1, 2):
+                u = q + dr + dc
+                if mark[u] == 0:
+                    mark[u] = 1
+                    touched[k] = u
+                    k += 1
+    for i in range(k):
+        u = touched[i]
+        mark[u] = 0
+        r = u // cp
+        c = u - r * cp
+        if r == 0 or r > rows or c == 0 or c > cols:  # border: never passable, never queued
             continue
-        expanded += 1
-        ru = u // cols
-        cu = u % cols
-        if g[u] > rhs[u]:
-            g[u] = rhs[u]
-            ist[0] = _heap_pop(heap, ist[0])
-            inq[u] = 0
-            for d in range(8):
-                rs = ru + _DR[d]
-                cs = cu + _DC[d]
-                if rs < 0 or rs >= rows or cs < 0 or cs >= cols:
-                    continue
-                s = rs * cols + cs
-                if s == goal:
-                    continue
-                c = _edge_cost(rs, cs, ru, cu, w, lethal, cols, res)
-                if c + g[u] < rhs[s]:
-                    rhs[s] = c + g[u]
-                    heap = _update_vertex(s, g, rhs, k1s, k2s, inq, heap, ist, fst)
-        else:
-            g_old = g[u]
-            g[u] = np.inf
-            for d in range(8):
-                rs = ru + _DR[d]
-                cs = cu + _DC[d]
-                if rs < 0 or rs >= rows or cs < 0 or cs >= cols:
-                    continue
-                s = rs * cols + cs
-                if s == goal:
-                    continue
-                c = _edge_cost(rs, cs, ru, cu, w, lethal, cols, res)
-                if c != np.inf and rhs[s] == c + g_old:  # s relied on u: recompute it
-                    rhs[s] = _best_rhs(s, g, w, lethal, rows, cols, res)
-                    heap = _update_vertex(s, g, rhs, k1s, k2s, inq, heap, ist, fst)
-            heap = _update_vertex(u, g, rhs, k1s, k2s, inq, heap, ist, fst)
-    return heap, expanded
+        if u != goal:
+            if wl[u] == np.inf:  # lethal: no edges, so no rhs depends on g(u): consistent at inf
+                g[u] = np.inf
+                rhs[u] = np.inf
+            else:
+                rhs[u] = _best_rhs(u, g, wl, cp, res)
+        _update_vertex(u, r, c, g, rhs, hk1, hk2, hn, pos, ist, fst)
+    return 0, lowest
 
 
 @njit(cache=True)
-def _extract(g, w, lethal, start, goal, rows, cols, res):
-    """Greedy descent of c + g from start. Returns (flat path, cost, ok)."""
-    path = np.empty(min(rows * cols, 1024), dtype=np.int64)
+def _dsl_compute(g, rhs, hk1, hk2, hn, pos, ist, fst, wl):
+    """ComputeShortestPath (optimised D* Lite). Returns the number of points expanded."""
+    cp = ist[5]
+    goal = ist[2]
+    start = ist[1]
+    res = fst[2]
+    rd = res * 1.4142135623730951
+    expanded = 0
+    while ist[0] > 0:
+        gs = g[start]
+        rs = rhs[start]
+        ms = min(gs, rs)
+        ks1 = ms + fst[0]  # h(start, start) = 0
+        t1 = hk1[0]
+        t2 = hk2[0]
+        if not (t1 < ks1 or (t1 == ks1 and t2 < ms) or rs > gs):
+            break
+        u = hn[0]
+        ru = u // cp
+        cu = u - ru * cp
+        gu = g[u]
+        hu = rhs[u]
+        mu = min(gu, hu)
+        n1 = mu + _h_start(ist, fst, ru, cu) + fst[0]
+        if t1 < n1 or (t1 == n1 and t2 < mu):  # the key was a lower bound: re-key in place
+            hk1[0] = n1
+            hk2[0] = mu
+            _hp_down(hk1, hk2, hn, pos, 0, ist[0])
+            continue
+        expanded += 1
+        wu = wl[u]
+        if gu > hu:  # overconsistent: g drops to rhs, neighbours may now go through u
+            g[u] = hu
+            _q_remove(hk1, hk2, hn, pos, ist, u)
+            for d in range(8):
+                s = u + _DR[d] * cp + _DC[d]
+                ws = wl[s]
+                if ws == np.inf or s == goal:
+                    continue
+                if d & 1:
+                    if wl[u + _DR[d] * cp] == np.inf or wl[u + _DC[d]] == np.inf:
+                        continue
+                    x = rd * (ws + wu) * 0.5 + hu
+                else:
+                    x = res * (ws + wu) * 0.5 + hu
+                if x < rhs[s]:
+                    rhs[s] = x
+                    _update_vertex(s, ru + _DR[d], cu + _DC[d], g, rhs, hk1, hk2, hn, pos, ist, fst)
+        else:  # underconsistent: g goes to inf, the neighbours that relied on u look again
+            g[u] = np.inf
+            if wu != np.inf:
+                for d in range(8):
+                    s = u + _DR[d] * cp + _DC[d]
+                    ws = wl[s]
+                    if ws == np.inf or s == goal:
+                        continue
+                    if d & 1:
+                        if wl[u + _DR[d] * cp] == np.inf or wl[u + _DC[d]] == np.inf:
+                            continue
+                        x = rd * (ws + wu) * 0.5 + gu
+                    else:
+                        x = res * (ws + wu) * 0.5 + gu
+                    if rhs[s] == x:
+                        rhs[s] = _best_rhs(s, g, wl, cp, res)
+                        _update_vertex(s, ru + _DR[d], cu + _DC[d], g, rhs, hk1, hk2, hn, pos, ist, fst)
+            _update_vertex(u, ru, cu, g, rhs, hk1, hk2, hn, pos, ist, fst)
+    return expanded
+
+
+@njit(cache=True)
+def _extract(g, wl, start, goal, rows, cols, res):
+    """Greedy descent of c + g from padded start to padded goal.
+
+    Returns (path as padded flat indices, path as unpadded (k, 2) row/col, cost, ok).
+    """
+    cp = cols + 2
+    rd = res * 1.4142135623730951
+    n = rows * cols
+    cap = min(n, 1024)
+    path = np.empty(cap, dtype=np.int64)
     path[0] = start
     k = 1
     cost = 0.0
     cur = start
     prev_d = -1
+    ok = True
     while cur != goal:
-        if k >= rows * cols:  # longer than the raster: a loop
-            return path[:k], cost, False
-        if k >= len(path):
-            bigger = np.empty(min(rows * cols, 2 * len(path)), dtype=np.int64)
+        if k >= n:  # longer than the raster: a loop
+            ok = False
+            break
+        if k >= cap:
+            cap = min(n, 2 * cap)
+            bigger = np.empty(cap, dtype=np.int64)
             bigger[:k] = path[:k]
             path = bigger
-        rc = cur // cols
-        cc = cur % cols
+        wc = wl[cur]
         best = np.inf
         best_c = np.inf
         best_d = -1
         for d in range(8):
-            rv = rc + _DR[d]
-            cv = cc + _DC[d]
-            if rv < 0 or rv >= rows or cv < 0 or cv >= cols:
+            v = cur + _DR[d] * cp + _DC[d]
+            wv = wl[v]
+            if wv == np.inf:
                 continue
-            v = rv * cols + cv
-            if g[v] == np.inf:
+            gv = g[v]
+            if gv == np.inf:
                 continue
-            c = _edge_cost(rc, cc, rv, cv, w, lethal, cols, res)
-            val = c + g[v]
+            if d & 1:
+                if wl[cur + _DR[d] * cp] == np.inf or wl[cur + _DC[d]] == np.inf:
+                    continue
+                c = rd * (wc + wv) * 0.5
+            else:
+                c = res * (wc + wv) * 0.5
+            val = c + gv
             if val < best or (val == best and d == prev_d):
                 best = val
                 best_c = c
                 best_d = d
-        if best_d < 0 or best == np.inf:
-            return path[:k], cost, False
+        if best_d < 0:
+            ok = False
+            break
         cost += best_c
-        cur = (rc + _DR[best_d]) * cols + cc + _DC[best_d]
+        cur = cur + _DR[best_d] * cp + _DC[best_d]
         prev_d = best_d
         path[k] = cur
         k += 1
-    return path[:k].copy(), cost, True
+    flat = path[:k].copy()
+    rc = np.empty((k, 2), dtype=np.int64)
+    for i in range(k):
+        r = flat[i] // cp
+        rc[i, 0] = r - 1
+        rc[i, 1] = flat[i] - r * cp - 1
+    return flat, rc, cost, ok
 
 
 # ---- A* ------------------------------------------------------------------------------------
@@ -654,9 +788,12 @@ def waypoints(path_rc: np.ndarray, weight: np.ndarray, lethal: np.ndarray, resol
     return np.asarray(path_rc, dtype=np.int64)[keep]
 
 
-def _make_plan(flat_path, cost, expanded, w, lethal, shape, res, tol) -> Plan:
+def _make_plan(flat_path, cost, expanded, w, lethal, shape, res, tol, path_rc=None) -> Plan:
+    """Waypoints and the Plan. ``flat_path`` indexes ``w``, ``lethal`` of ``shape`` (the padded
+    raster for the planner, which passes its unpadded ``path_rc``)."""
     cols = shape[1]
-    path_rc = np.stack([flat_path // cols, flat_path % cols], axis=1).astype(np.int64)
+    if path_rc is None:
+        path_rc = np.stack([flat_path // cols, flat_path % cols], axis=1).astype(np.int64)
     keep = _waypoints(flat_path, w, lethal, cols, res, tol)
     return Plan(path_rc=path_rc, cost=float(cost), waypoints_rc=path_rc[keep], expanded=int(expanded))
 
@@ -714,34 +851,51 @@ class IncrementalPlanner:
     def __init__(self, weight: np.ndarray, lethal: np.ndarray, goal_rc: tuple[int, int], *,
                  resolution_m: float = 1.0, cost_tolerance: float = WAYPOINT_COST_TOLERANCE) -> None:
         w, leth, shape = _as_flat(weight, lethal)
+        rows, cols = shape
         self.shape = shape
         self.resolution_m = float(resolution_m)
         self.cost_tolerance = float(cost_tolerance)
         self.goal_rc = (int(goal_rc[0]), int(goal_rc[1]))
-        self._w = w.copy()
-        self._lethal = leth.copy()
         self._h_weight = float(w.min())
-        n = shape[0] * shape[1]
+        cp = cols + 2
+        n = (rows + 2) * cp
+        # padded state (see "D* Lite" above the kernels): border points are lethal
+        self._leth = np.ones((rows + 2, cp), dtype=bool)
+        self._leth[1:-1, 1:-1] = leth.reshape(shape)
+        self._wl = np.full((rows + 2, cp), np.inf)
+        self._wl[1:-1, 1:-1] = np.where(leth, np.inf, w).reshape(shape)
+        self._leth = self._leth.reshape(-1)
+        self._wl = self._wl.reshape(-1)
         self._g = np.empty(n)
         self._rhs = np.empty(n)
-        self._k1 = np.empty(n)
-        self._k2 = np.empty(n)
-        self._inq = np.zeros(n, dtype=np.uint8)
+        self._pos = np.empty(n, dtype=np.int32)
         self._mark = np.zeros(n, dtype=np.uint8)
-        self._heap = np.empty((4096, 3))
-        goal = self.goal_rc[0] * shape[1] + self.goal_rc[1] if _inside(self.goal_rc, shape) else -1
-        self._ist = np.array([0, -1, goal, shape[0], shape[1]], dtype=np.int64)
+        # the heap never holds more than one slot per point: allocated once (pages only touched
+        # when used)
+        self._hk1 = np.empty(n)
+        self._hk2 = np.empty(n)
+        self._hn = np.empty(n, dtype=np.int32)
+        goal = self._pad(self.goal_rc) if _inside(self.goal_rc, shape) else -1
+        self._ist = np.array([0, -1, goal, rows, cols, cp], dtype=np.int64)
         self._fst = np.array([0.0, self._h_scale(), self.resolution_m])
         self._initialised = False
         self.resets = 0
         """How many times the search was restarted from scratch (a safety net; expected 0)."""
 
+    def _pad(self, rc: tuple[int, int]) -> int:
+        """Padded flat index of an in-raster (row, col)."""
+        return (rc[0] + 1) * (self.shape[1] + 2) + rc[1] + 1
+
+    def _inner(self, a: np.ndarray) -> np.ndarray:
+        """View of a padded per-point array as (rows, cols), the border dropped (diagnostics)."""
+        rows, cols = self.shape
+        return a.reshape(rows + 2, cols + 2)[1:-1, 1:-1]
+
     def _h_scale(self) -> float:
         return self.resolution_m * self._h_weight * _H_SHRINK
 
     def _rekey(self) -> None:
-        self._heap = _dsl_rekey(self._g, self._rhs, self._k1, self._k2, self._inq, self._heap,
-                                self._ist, self._fst)
+        _dsl_rekey(self._g, self._rhs, self._hk1, self._hk2, self._hn, self._pos, self._ist, self._fst)
 
     @property
     def h_weight(self) -> float:
@@ -754,74 +908,74 @@ class IncrementalPlanner:
         Parameters
         ----------
         changed_flat_indices : array_like
-            (k,) int flat indices (e.g. from :meth:`ccd_server.costmap.CostField.update`).
-            Points not listed are assumed unchanged.
+            (k,) int flat indices (e.g. from :meth:`ccd_server.costmap.CostField.update`);
+            repeats are allowed. Points not listed are assumed unchanged.
         weight, lethal : np.ndarray
             The new full cost arrays, shape (rows, cols); only the listed points are read.
         """
-        idx = np.unique(np.asarray(changed_flat_indices, dtype=np.int64).ravel())
-        n = self.shape[0] * self.shape[1]
-        if idx.size and (idx[0] < 0 or idx[-1] >= n):
-            raise ValueError("changed index outside the raster")
+        idx = np.asarray(changed_flat_indices, dtype=np.int64).reshape(-1)
         if idx.size == 0:
             return
-        new_w = np.asarray(weight, dtype=np.float64).reshape(-1)[idx]
-        if not np.all(np.isfinite(new_w)) or np.any(new_w <= 0):
+        n = self.shape[0] * self.shape[1]
+        w = np.asarray(weight, dtype=np.float64).reshape(-1)
+        leth = np.asarray(lethal, dtype=bool).reshape(-1)
+        if w.size != n or leth.size != n:
+            raise ValueError(f"weight and lethal must have {n} points")
+        status, lowest = _dsl_touch(idx, w, leth, self._initialised, self._g, self._rhs, self._hk1,
+                                    self._hk2, self._hn, self._pos, self._ist, self._fst, self._wl,
+                                    self._leth, self._mark)
+        if status == 1:
+            raise ValueError("changed index outside the raster")
+        if status == 2:
             raise ValueError("weights must be finite and > 0")
-        self._w[idx] = new_w
-        self._lethal[idx] = np.asarray(lethal, dtype=bool).reshape(-1)[idx]
-        lowest = float(new_w.min())
-        if not self._initialised:
-            self._h_weight = min(self._h_weight, lowest)
-            self._fst[1] = self._h_scale()
-            return
-        self._heap = _dsl_touch(idx, self._g, self._rhs, self._k1, self._k2, self._inq, self._heap,
-                                self._ist, self._fst, self._w, self._lethal, self._mark)
         if lowest < self._h_weight:
             self._h_weight = lowest
             self._fst[1] = self._h_scale()
-            self._rekey()
+            if self._initialised:
+                self._rekey()
 
     def _reset(self, start: int) -> None:
         self._ist[1] = start
-        self._heap = _dsl_init(self._g, self._rhs, self._k1, self._k2, self._inq, self._heap,
-                               self._ist, self._fst)
+        _dsl_init(self._g, self._rhs, self._hk1, self._hk2, self._hn, self._pos, self._ist, self._fst)
         self._initialised = True
 
     def plan(self, start_rc: tuple[int, int]) -> Plan | NoPath:
         """Best path from ``start_rc`` (raster row, col) to the goal with the current costs."""
         start_rc = (int(start_rc[0]), int(start_rc[1]))
-        if not (_inside(start_rc, self.shape) and self._ist[2] >= 0):
+        ist, fst = self._ist, self._fst
+        goal = int(ist[2])
+        if not (_inside(start_rc, self.shape) and goal >= 0):
             return NoPath("outside")
-        cols = self.shape[1]
-        start = start_rc[0] * cols + start_rc[1]
-        goal = int(self._ist[2])
+        cp = self.shape[1] + 2
+        start = self._pad(start_rc)
         if not self._initialised:
             self._reset(start)
-        elif start != self._ist[1]:
-            self._fst[0] += _octile(int(self._ist[1]), start, cols, float(self._fst[1]))
-            self._ist[1] = start
-            if self._fst[0] > _KM_REKEY_STEPS * self._fst[1]:
+        elif start != ist[1]:
+            prev = int(ist[1])
+            dr, dc = abs(prev // cp - start // cp), abs(prev % cp - start % cp)
+            fst[0] += fst[1] * (max(dr, dc) + 0.41421356237309515 * min(dr, dc))
+            ist[1] = start
+            if fst[0] > _KM_REKEY_STEPS * fst[1]:
                 self._rekey()
-        if self._lethal[start]:
+        if self._leth[start]:
             return NoPath("start_lethal")
-        if self._lethal[goal]:
+        if self._leth[goal]:
             return NoPath("goal_lethal")
         expanded = 0
         for attempt in range(2):
-            self._heap, e = _dsl_compute(self._g, self._rhs, self._k1, self._k2, self._inq, self._heap,
-                                         self._ist, self._fst, self._w, self._lethal)
-            expanded += int(e)
+            expanded += int(_dsl_compute(self._g, self._rhs, self._hk1, self._hk2, self._hn, self._pos,
+                                         ist, fst, self._wl))
             if start == goal:
-                path, cost, ok = np.array([start], dtype=np.int64), 0.0, True
+                flat, rc, cost, ok = (np.array([start], dtype=np.int64),
+                                      np.array([start_rc], dtype=np.int64), 0.0, True)
             elif min(self._g[start], self._rhs[start]) == np.inf:
                 return NoPath("unreachable", expanded)
             else:
-                path, cost, ok = _extract(self._g, self._w, self._lethal, start, goal,
-                                          self.shape[0], cols, self.resolution_m)
+                flat, rc, cost, ok = _extract(self._g, self._wl, start, goal, self.shape[0],
+                                              self.shape[1], self.resolution_m)
             if ok:
-                return _make_plan(path, cost, expanded, self._w, self._lethal, self.shape,
-                                  self.resolution_m, self.cost_tolerance)
+                return _make_plan(flat, cost, expanded, self._wl, self._leth, (self.shape[0] + 2, cp),
+                                  self.resolution_m, self.cost_tolerance, rc)
             self.resets += 1  # numerically stuck descent: restart the search from scratch
             self._reset(start)
         raise PlanningError("D* Lite path extraction failed twice")
@@ -830,7 +984,7 @@ class IncrementalPlanner:
         """Current g value of a point (inf where unknown or unreachable); for diagnostics."""
         if not self._initialised:
             return float("inf")
-        return float(self._g[int(rc[0]) * self.shape[1] + int(rc[1])])
+        return float(self._g[self._pad((int(rc[0]), int(rc[1])))])
 
 
 # ---- world conversions ---------------------------------------------------------------------

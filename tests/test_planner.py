@@ -190,7 +190,8 @@ def test_change_outside_the_search_focus_costs_no_expansion():
     dsl = IncrementalPlanner(w, leth, (20, 39))
     before = dsl.plan((20, 10))
     rows = np.arange(40 * 40) // 40
-    front = np.flatnonzero((dsl._inq == 1) & np.isfinite(dsl._rhs) & (np.abs(rows - 20) > 3))
+    queued = dsl._inner(dsl._pos) >= 0
+    front = np.flatnonzero(queued.ravel() & np.isfinite(dsl._inner(dsl._rhs)).ravel() & (np.abs(rows - 20) > 3))
     assert front.size > 0
     w.flat[front] = 3.0
     dsl.update(front, w, leth)
@@ -225,6 +226,21 @@ def same_answer(got, ref, w, leth, start, goal, res):
     check_plan(got, w, leth, start, goal, res)
 
 
+def check_queue(dsl: IncrementalPlanner) -> None:
+    """D* Lite's queue invariants: the heap is ordered, every slot and position agree, and the
+    queued points are exactly the locally inconsistent ones (g != rhs)."""
+    size = int(dsl._ist[0])
+    k1, k2, hn, pos = dsl._hk1[:size], dsl._hk2[:size], dsl._hn[:size], dsl._pos
+    for i in range(1, size):
+        p = (i - 1) // 2
+        assert (k1[p], k2[p]) <= (k1[i], k2[i]), "heap order"
+    np.testing.assert_array_equal(pos[hn], np.arange(size))
+    queued = np.zeros(pos.size, dtype=bool)
+    queued[hn] = True
+    assert queued.sum() == (pos >= 0).sum() == size
+    np.testing.assert_array_equal(queued, dsl._g != dsl._rhs)
+
+
 @pytest.mark.parametrize("seed", range(16))
 def test_property_incremental_equals_fresh_astar(seed, monkeypatch):
     rng = np.random.default_rng(1000 + seed)
@@ -234,11 +250,11 @@ def test_property_incremental_equals_fresh_astar(seed, monkeypatch):
     goal = free_point(rng, leth)
     start = free_point(rng, leth)
     dsl = IncrementalPlanner(w, leth, goal, resolution_m=res)
-    if seed % 2:  # exercise heap compaction / growth and the km re-keying on every other seed
-        dsl._heap = np.empty((4, 3))
+    if seed % 2:  # exercise the km re-keying on every other seed
         monkeypatch.setattr(planner_module, "_KM_REKEY_STEPS", 3.0)
     for _ in range(30):
         got = dsl.plan(start)
+        check_queue(dsl)
         ref = astar(w, leth, start, goal, resolution_m=res)
         same_answer(got, ref, w, leth, start, goal, res)
         if isinstance(ref, Plan):
@@ -266,6 +282,7 @@ def test_property_incremental_equals_fresh_astar(seed, monkeypatch):
             leth[goal] = False
             idx = np.append(idx, goal[0] * shape[1] + goal[1])
         dsl.update(idx, w, leth)
+        check_queue(dsl)
         # the start moves along the path (or jumps somewhere else now and then)
         if isinstance(got, Plan) and len(got.path_rc) > 1 and rng.random() < 0.8:
             start = tuple(int(v) for v in got.path_rc[min(int(rng.integers(1, 4)), len(got.path_rc) - 1)])
