@@ -86,6 +86,29 @@ def test_lethal_equals_brute_force_erosion(radius_m):
     np.testing.assert_array_equal(f.lethal, brute_lethal(s, radius_m / 0.1, CFG.safe_threshold))
 
 
+@pytest.mark.parametrize("radius_m", [0.0, 0.12, 0.32])
+def test_compiled_window_equals_numpy_formulas(radius_m):
+    # CostField runs the footprint test, the weights and the diff in one compiled pass; it must
+    # give exactly dilate_disc (outside = unsafe) of ~(S >= thr) minus the own body, and
+    # quantised_weight of U (NaN, below 0 and above 1 included).
+    rng = np.random.default_rng(3)
+    shape, res = (23, 31), 0.04
+    f = CostField(shape, res, CFG, radius_m)
+    for k in range(6):
+        s = rng.uniform(0.3, 1.0, shape)
+        s[rng.random(shape) < 0.05] = np.nan
+        u = rng.uniform(-0.2, 1.2, shape)
+        u[rng.random(shape) < 0.05] = np.nan
+        if k == 3:
+            f.set_own_body((11.0, 15.0), 0.1, s)
+        f.update(s, u, DirtyRegion(2, 20, 5, 29) if k else None)
+        if k:  # a window first (test_region_update_... checks windows), then the whole raster
+            f.update(s, u, DirtyRegion.full(shape))
+        want = dilate_disc(~(s >= CFG.safe_threshold) & ~f.body_mask, radius_m / res, outside=True)
+        np.testing.assert_array_equal(f.lethal, want)
+        np.testing.assert_array_equal(f.weight, f.quantised_weight(u))
+
+
 def test_quantised_weight():
     f = CostField((1, 5), 0.1, CFG, 0.0)
     u = np.array([[0.0, 0.024, 0.026, 0.5, np.nan]])
