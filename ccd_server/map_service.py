@@ -41,6 +41,7 @@ log = logging.getLogger("ccd_server.service")
 QUERY_REPLY_TIMEOUT_S = 5.0
 MAX_PENDING_BATCHES = 200_000  # a hard bound on queued samples; readings are bounded by config
 MAX_READINGS_PER_STEP = 50_000  # readings applied per event-loop step
+TILING_REPEAT_S = 1.0  # the routing announcement (ccd/tiling) is repeated this often
 
 
 class MapService:
@@ -88,7 +89,7 @@ class MapService:
             self.bus.subscribe(k.world_events_all, lambda key, payload: self._control.push(("world", None)))
             self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.core.to_npz), False))
             self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(self._status_bytes), True))
-            announce_tiling(self.bus, k, untiled_message(self.core.grid))
+            self._tasks.append(announce_tiling(self.bus, k, untiled_message(self.core.grid)))
             publish = self._publish_loop
         else:
             tid = self.tile.id
@@ -100,8 +101,8 @@ class MapService:
             self.bus.queryable(k.tile_status(tid), lambda key, params: (self._in_loop(self._status_bytes), True))
             self.bus.token(k.tile_worker(tid))  # after the queryables: whoever sees it can ask
             publish = self._publish_tile_loop
-        self._tasks = [asyncio.create_task(self._expire_loop(), name="expire"),
-                       asyncio.create_task(publish(), name="updates")]
+        self._tasks += [asyncio.create_task(self._expire_loop(), name="expire"),
+                        asyncio.create_task(publish(), name="updates")]
         # a CCD that starts after the nodes learns their placements by asking
         self._spawn_query(k.sensors_all)
         if self.tile is None:
@@ -305,11 +306,18 @@ def tiling_message(grid: Grid, layout: TileLayout) -> Tiling:
                   stamp=time.time())
 
 
-def announce_tiling(bus: Bus, keys: Keys, msg: Tiling) -> None:
-    """Tell the nodes where to publish: now (nodes already up) and on request (late nodes)."""
+def announce_tiling(bus: Bus, keys: Keys, msg: Tiling) -> asyncio.Task:
+    """Tell the nodes where to publish: on request (a node starting) and every
+    ``TILING_REPEAT_S`` (a node whose query raced its connection, or that followed another
+    CCD before). Returns the repeating task (cancel it to stop)."""
     payload = msg.to_bytes()
     bus.queryable(keys.ccd_tiling, lambda key, params: (payload, True))
-    bus.put(keys.ccd_tiling, payload, command=True)
+
+    async def repeat():
+        while True:
+            bus.put(keys.ccd_tiling, payload, command=True)
+            await asyncio.sleep(TILING_REPEAT_S)
+    return asyncio.create_task(repeat(), name="tiling")
 
 
 def map_update(version: int, region: DirtyRegion, grid: Grid, S: np.ndarray) -> MapUpdate:

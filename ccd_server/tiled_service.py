@@ -103,8 +103,8 @@ class TiledMapService:
             k.tile_workers_all, lambda key, alive: inbox.push(("worker", k.last_segment(key), alive)))
         self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.to_npz), False))
         self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(lambda: self.status().to_bytes()), True))
-        announce_tiling(self.bus, k, tiling_message(self.grid, self.layout))
-        self._tasks = [asyncio.create_task(self._publish_loop(), name="updates")]
+        self._tasks = [announce_tiling(self.bus, k, tiling_message(self.grid, self.layout)),
+                       asyncio.create_task(self._publish_loop(), name="updates")]
         self._spawn(self._ask_placements, k.sensors_all)
         self._spawn(self._refresh_truth)
         log.info("tiled CCD up: %s tiles (%s) over raster %s", self.layout.spec,

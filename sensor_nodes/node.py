@@ -103,6 +103,7 @@ class SensorNode:
         # (tile id, which hosted sensors reach it (bool per sensor), publisher)
         self._routes: list[tuple[str, np.ndarray, object]] | None = None
         self._footprints = None
+        self._tiling_key = None
 
     # ---- wiring -----------------------------------------------------------------------------
     def announcement(self) -> SensorAnnouncement:
@@ -129,8 +130,9 @@ class SensorNode:
         self.bus.token(k.node_token(self.node_id))
         log.info("%s: hosting %d sensors, publishing on %s", self.node_id, len(self.sensors),
                  k.readings(self.node_id))
-        # a CCD already up says how it wants the readings routed (a later one announces it)
-        threading.Thread(target=self._ask_tiling, name="ask-tiling", daemon=True).start()
+        # a CCD already up says how it wants the readings routed (a later one announces it);
+        # asked before the first round so that no batch goes out on a key nobody reads
+        self._ask_tiling()
 
     def _ask_tiling(self) -> None:
         for _key, payload in self.bus.get(self.keys.ccd_tiling, 2.0)[:1]:
@@ -138,6 +140,10 @@ class SensorNode:
 
     def _set_tiling(self, msg: Tiling) -> None:
         """Route readings as the CCD asks: every sensor to each tile its cone reaches."""
+        layout_key = (msg.spec, tuple(msg.raster_shape), tuple((t.id, tuple(t.region)) for t in msg.tiles))
+        if layout_key == self._tiling_key:
+            return  # the CCD repeats its announcement
+        self._tiling_key = layout_key
         if list(msg.raster_shape) != list(self.grid.shape):
             log.error("%s: the CCD's raster is %s but this node's scenario has %s: readings keep "
                       "their untiled key (is the CCD running another scenario?)", self.node_id,

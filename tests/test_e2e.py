@@ -120,6 +120,68 @@ def test_cli_processes_keep_a_live_map_and_world_commands_reach_it(tmp_path):
     assert codes == [0, 0], [p.read_text()[-2000:] for p in (tmp_path / "ccd.log", tmp_path / "nodes.log")]
 
 
+def test_tiled_ccd_cli_stitches_across_the_border_and_restarts_a_killed_worker(tmp_path):
+    config = str(ROOT / "configs" / "paper_static.toml")
+    cfg = load_config(config)
+    grid = Grid.from_config(cfg.area)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs = [start(["ccd_server.cli", "run", "--config", config, "--listen", ep, "--no-nav", "--tiles", "2x1"],
+                   tmp_path / "ccd.log"),
+             start(["sensor_nodes.cli", "run", "--config", config, "--nodes", "2", "--connect", ep], tmp_path / "nodes.log")]
+    session = plain_session(ep)
+
+    def status():
+        raw = query(session, "wsn/ccd/status")
+        return json.loads(raw) if raw else None
+
+    try:
+        def warm():
+            st = status()
+            return st if (st and st["sensors_alive"] == 1600 and st["readings_applied"] > 40 * 1600
+                          and [t["alive"] for t in st["tiles"]] == [True, True]) else None
+
+        st = wait_for_sync(warm, timeout_s=120, interval_s=0.3, what="tiled CCD with 1600 live sensors")
+        assert [t["id"] for t in st["tiles"]] == ["r0c0", "r0c1"]
+        # a box across the tile border (x = 2.5 m) in the free row of cells 190/191
+        cx, cy = grid.width_m / 2, grid.cell_center(190)[1]
+        r, c = grid.point_index(cx, cy)
+        add = subprocess.run([sys.executable, "-m", "sensor_nodes.cli", "world", "add", "box1", "--rect",
+                              f"{cx - 0.06},{cy - 0.06},{cx + 0.06},{cy + 0.06}", "--connect", ep],
+                             cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert add.returncode == 0, add.stderr
+
+        def blocked():
+            m = np.load(io.BytesIO(query(session, "wsn/ccd/map")))
+            box = m["S"][r - 1:r + 2, c - 2:c + 2]  # both sides of the border
+            return m if m["truth"][r, c - 1:c + 1].all() and box.max() < cfg.planner.safe_threshold else None
+
+        m = wait_for_sync(blocked, timeout_s=10, interval_s=0.2, what="the border box in the stitched map")
+        free = m["S"][r - 12:r + 13, c - 12:c + 12][m["truth"][r - 12:r + 13, c - 12:c + 12] == 0]
+        assert (free >= 0).all() and m["S"].shape == grid.shape
+        # SIGKILL the right tile's worker: its tile goes indeterminate, the pool restarts it
+        workers = subprocess.run(["pgrep", "-f", "tile-worker.*--tile r0c1"], capture_output=True,
+                                 text=True).stdout.split()
+        assert len(workers) == 1, workers
+        os.kill(int(workers[0]), signal.SIGKILL)
+        t_kill = time.monotonic()
+        st = wait_for_sync(lambda: (s := status()) and not s["tiles"][1]["alive"] and s, timeout_s=5,
+                           interval_s=0.05, what="the killed worker declared gone")
+        assert time.monotonic() - t_kill <= 2.0
+        m = np.load(io.BytesIO(query(session, "wsn/ccd/map")))  # a restart takes over a second
+        half = grid.shape[1] // 2
+        assert (m["I"][:, half:] == 1.0).all() and m["I"][:, :half].mean() < 0.5
+        wait_for_sync(lambda: (s := status()) and s["tiles"][1]["alive"] and s["tiles"][1]["readings_applied"] > 0,
+                      timeout_s=60, interval_s=0.3, what="the restarted worker back with readings")
+    finally:
+        session.close()
+        codes = stop(procs)
+    log = (tmp_path / "ccd.log").read_text()
+    assert codes == [0, 0], log[-3000:]
+    assert "restart 1 of" in log
+    left = subprocess.run(["pgrep", "-f", f"tile-worker.*{ep}"], capture_output=True, text=True).stdout.split()
+    assert not left, f"tile workers left behind: {left}"
+
+
 def test_paper_dynamic_demo_global_reroutes_early_local_only_backtracks(tmp_path):
     out = tmp_path / "out"
     run = subprocess.run([sys.executable, "-m", "robot_client.demo", "--config", "configs/paper_dynamic.toml",
