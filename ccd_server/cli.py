@@ -71,6 +71,8 @@ async def _serve(cfg, args) -> int:
     from .map_service import MapService
 
     listen, connect = network_overrides(cfg, args)
+    tiles = args.tiles or cfg.ccd.tiles
+    layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -80,8 +82,6 @@ async def _serve(cfg, args) -> int:
 
     compile_kernels(cfg)  # before going live: a compile mid-service would stall the loop
     log.info("kernels ready in %.1f s", time.monotonic() - t0)
-    tiles = args.tiles or cfg.ccd.tiles
-    layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
     if layout is not None:
         listen = [concrete_endpoint(ep) for ep in listen]  # the workers connect to it
     bus = Bus.open(cfg.network, listen=listen, connect=connect)

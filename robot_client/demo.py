@@ -76,7 +76,7 @@ def _status(bus: Bus, keys: Keys) -> CcdStatus | None:
         return None
 
 
-def run_mode(config: str, mode: str, workdir: Path, timeout_s: float) -> dict:
+def run_mode(config: str, mode: str, workdir: Path, timeout_s: float, tiles: str | None = None) -> dict:
     cfg = load_config(config)
     keys = Keys(cfg.network.prefix)
     ep = _free_endpoint()
@@ -86,9 +86,10 @@ def run_mode(config: str, mode: str, workdir: Path, timeout_s: float) -> dict:
     lock = threading.Lock()
     n_sensors = len(scenario_sensors(cfg))
     try:
-        _say(f"{mode}: starting ccd-server on {ep} and {cfg.nodes.count} sensor-node processes")
+        _say(f"{mode}: starting ccd-server on {ep}{f' with {tiles} tile workers' if tiles else ''} "
+             f"and {cfg.nodes.count} sensor-node processes")
         procs.start(["ccd_server.cli", "run", "--config", config, "--listen", ep, "--no-baselines",
-                     "--report-s", "5"], workdir / f"{mode}_ccd.log")
+                     "--report-s", "5", *(["--tiles", tiles] if tiles else [])], workdir / f"{mode}_ccd.log")
         procs.start(["sensor_nodes.cli", "run", "--config", config, "--connect", ep,
                      "--epoch", repr(epoch)], workdir / f"{mode}_nodes.log")
         with Bus.open(cfg.network, connect=[ep]) as bus:
@@ -173,6 +174,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", default="global,local_only")
     ap.add_argument("--timeout", type=float, default=40.0, help="seconds each robot may drive")
     ap.add_argument("--logs", default=None, help="keep the processes' logs in this folder")
+    ap.add_argument("--tiles", default=None, metavar="COLSxROWS",
+                    help="run the CCD sharded over tile workers (ccd-server run --tiles)")
     args = ap.parse_args(argv)
     setup_logging("WARNING")
     with exit_on_config_error():
@@ -188,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
             Path(tmp).mkdir(parents=True, exist_ok=True)
         for mode in args.modes.split(","):
             try:
-                r = run_mode(args.config, mode, Path(tmp), args.timeout)
+                r = run_mode(args.config, mode, Path(tmp), args.timeout, args.tiles)
             except RuntimeError as err:
                 print(f"error: {err}", file=sys.stderr)
                 for f in sorted(Path(tmp).glob(f"{mode}_*.log")):

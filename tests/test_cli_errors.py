@@ -181,3 +181,24 @@ def test_entry_point_prints_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["error: --goal (9.0, 9.0) is outside the 5.0 x 5.0 m area"]
     assert proc.stdout == ""
+
+
+# ---- ccd-server run --tiles / tile-worker ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("spec,why", [("0x1", "COLSxROWS"), ("2by1", "COLSxROWS"), ("21x1", "only 20 x 20 cells"),
+                                      ("9x9", "at most 64 tiles")])
+def test_run_refuses_bad_tiles(spec, why, capsys):
+    err = run_main(ccd_cli.main, ["run", "--config", CONFIG, "--tiles", spec], capsys)
+    assert why in err
+
+
+def test_tile_worker_needs_a_layout_and_a_tile_of_it(capsys):
+    assert "needs --tiles" in run_main(ccd_cli.main, ["tile-worker", "--config", CONFIG, "--tile", "r0c0"], capsys)
+    err = run_main(ccd_cli.main, ["tile-worker", "--config", CONFIG, "--tiles", "2x1", "--tile", "r1c0"], capsys)
+    assert "no tile 'r1c0'" in err and "r0c0, r0c1" in err
+
+
+def test_bad_tiles_in_the_scenario_file_name_the_field(capsys):
+    err = run_main(ccd_cli.main, ["run", "--config", CONFIG, "--set", "ccd.tiles=\"2x\""], capsys)
+    assert "ccd.tiles" in err

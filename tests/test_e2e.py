@@ -197,3 +197,20 @@ def test_paper_dynamic_demo_global_reroutes_early_local_only_backtracks(tmp_path
     assert loc["arrived"] and not loc["entered_obstacle"]
     assert loc["distance_m"] > g["distance_m"]
     assert (out / "paper_dynamic.png").stat().st_size > 10_000
+
+
+def test_paper_dynamic_demo_on_a_ccd_sharded_into_four_tiles(tmp_path):
+    """The headline demonstration with the map cut across the pocket's wall (tile borders at
+    y = 1.25, 2.5 and 3.75 m): the stitched map reroutes the robot as early as one process."""
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "robot_client.demo", "--config", "configs/paper_dynamic.toml",
+                          "--modes", "global", "--tiles", "1x4", "--out", str(out)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    g = json.loads((out / "paper_dynamic_comparison.json").read_text())["table"][0]
+    grid = Grid.from_config(load_config(ROOT / "configs" / "paper_dynamic.toml").area)
+    assert g["arrived"] and g["reached_goal_cell"] and not g["entered_obstacle"]
+    assert g["reroute_cell"] is not None and grid.cell_row_col(g["reroute_cell"])[0] < grid.cell_row_col(101)[0]
+    status = json.loads((out / "paper_dynamic_comparison.json").read_text())["runs"]["global"]["final_status"]
+    assert [t["id"] for t in status["tiles"]] == ["r0c0", "r1c0", "r2c0", "r3c0"]
+    assert all(t["alive"] and t["readings_applied"] > 0 for t in status["tiles"])

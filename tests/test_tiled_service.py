@@ -15,7 +15,17 @@ from ccd_server.fuzzy_map import FuzzyMap
 from ccd_server.geometry import Grid, scenario_sensors
 from ccd_server.map_service import MapService, untiled_message
 from ccd_server.nav_service import NavService
-from ccd_server.protocol import CcdStatus, Goal, Keys, PathMsg, Pose, decode_readings, encode_readings
+from ccd_server.protocol import (
+    CcdStatus,
+    Goal,
+    Keys,
+    PathMsg,
+    Pose,
+    TileInfo,
+    Tiling,
+    decode_readings,
+    encode_readings,
+)
 from ccd_server.tiled_service import UNROUTED, TiledMapService
 from ccd_server.tiling import TileLayout
 from sensor_nodes.node import SensorNode, node_share
@@ -194,8 +204,8 @@ async def test_node_routing_follows_the_ccd_announcement(tiled):
         np.testing.assert_array_equal(node._routes[k][1], want)
     node._set_tiling(untiled_message(h.grid))
     assert node._routes is None  # a single-process CCD took over
-    wrong = untiled_message(Grid.from_config(h.cfg.area.model_copy(update={"width_m": 2.0})))
-    wrong = wrong.model_copy(update={"tiles": [{"id": "r0c0", "region": [0, 40, 0, 80]}], "spec": "1x1"})
+    wrong = Tiling(spec="1x1", raster_shape=[40, 80], tiles=[TileInfo(id="r0c0", region=[0, 40, 0, 80])],
+                   stamp=time.time())
     node._set_tiling(wrong)
     assert node._routes is None  # another scenario's raster: keep the untiled key, say so
 
