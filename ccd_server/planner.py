@@ -199,268 +199,245 @@ def _heap_pop(heap, size):
 # inf at a lethal or border point: an edge touching a lethal point costs inf by itself.
 # The priority queue is an indexed binary heap (``hk1``, ``hk2``, ``hn``: keys and point of each
 # slot; ``pos``: a point's slot or -1): every queued point is in it exactly once, with its key.
-# ist: [heap size, start, goal, rows, cols, cp]   fst: [km, h scale (res * h_weight), res]
+# ist: [heap size, start, goal, rows, cols, cp, start's padded row, start's padded col]
+# fst: [km, h scale (res * h_weight), res]
+#
+# All D* Lite operations are one compiled function, ``_dsl_run``, whose helpers (heap moves,
+# UpdateVertex, the rhs minimum) are closures over its arrays: numba inlines them with no
+# reference counting. The same helpers as separate @njit functions taking the arrays as
+# arguments cost ~30-60 ns per call in array reference counts (atomic increments), several times
+# the work of a typical call; the search makes thousands of such calls per repair.
+
+_OP_INIT, _OP_REKEY, _OP_TOUCH, _OP_COMPUTE = 0, 1, 2, 3
 
 
 @njit(cache=True)
-def _hp_up(hk1, hk2, hn, pos, i):
-    """Move slot i towards the root until its parent's key is not larger."""
-    k1 = hk1[i]
-    k2 = hk2[i]
-    n = hn[i]
-    while i > 0:
-        p = (i - 1) >> 1
-        p1 = hk1[p]
-        if k1 < p1 or (k1 == p1 and k2 < hk2[p]):
-            hk1[i] = p1
-            hk2[i] = hk2[p]
-            hn[i] = hn[p]
-            pos[hn[i]] = i
-            i = p
-        else:
-            break
-    hk1[i] = k1
-    hk2[i] = k2
-    hn[i] = n
-    pos[n] = i
+def _dsl_run(op, changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos, ist, fst, wl, leth, mark):
+    """One D* Lite operation on the planner's state. Returns (status, lowest weight, expanded).
 
-
-@njit(cache=True)
-def _hp_down(hk1, hk2, hn, pos, i, size):
-    """Move slot i towards the leaves until no child's key is smaller."""
-    k1 = hk1[i]
-    k2 = hk2[i]
-    n = hn[i]
-    while True:
-        m = 2 * i + 1
-        if m >= size:
-            break
-        m1 = hk1[m]
-        m2 = hk2[m]
-        if m + 1 < size:
-            r1 = hk1[m + 1]
-            if r1 < m1 or (r1 == m1 and hk2[m + 1] < m2):
-                m += 1
-                m1 = r1
-                m2 = hk2[m]
-        if m1 < k1 or (m1 == k1 and m2 < k2):
-            hk1[i] = m1
-            hk2[i] = m2
-            hn[i] = hn[m]
-            pos[hn[i]] = i
-            i = m
-        else:
-            break
-    hk1[i] = k1
-    hk2[i] = k2
-    hn[i] = n
-    pos[n] = i
-
-
-@njit(cache=True)
-def _q_set(hk1, hk2, hn, pos, ist, u, k1, k2):
-    """Queue point u with key (k1, k2): insert, or move it to its new key."""
-    i = pos[u]
-    if i < 0:
-        i = ist[0]
-        ist[0] = i + 1
-        hk1[i] = k1
-        hk2[i] = k2
-        hn[i] = u
-        _hp_up(hk1, hk2, hn, pos, i)
-        return
-    o1 = hk1[i]
-    o2 = hk2[i]
-    if k1 == o1 and k2 == o2:
-        return
-    hk1[i] = k1
-    hk2[i] = k2
-    if k1 < o1 or (k1 == o1 and k2 < o2):
-        _hp_up(hk1, hk2, hn, pos, i)
-    else:
-        _hp_down(hk1, hk2, hn, pos, i, ist[0])
-
-
-@njit(cache=True)
-def _q_remove(hk1, hk2, hn, pos, ist, u):
-    """Take point u (queued) out of the queue."""
-    i = pos[u]
-    pos[u] = -1
-    size = ist[0] - 1
-    ist[0] = size
-    if i == size:
-        return
-    hk1[i] = hk1[size]
-    hk2[i] = hk2[size]
-    hn[i] = hn[size]
-    pos[hn[i]] = i
-    if i > 0:
-        p = (i - 1) >> 1
-        if hk1[i] < hk1[p] or (hk1[i] == hk1[p] and hk2[i] < hk2[p]):
-            _hp_up(hk1, hk2, hn, pos, i)
-            return
-    _hp_down(hk1, hk2, hn, pos, i, size)
-
-
-@njit(cache=True)
-def _h_start(ist, fst, r, c):
-    """Octile heuristic between padded (r, c) and the start."""
-    cp = ist[5]
-    s = ist[1]
-    rs = s // cp
-    dr = abs(r - rs)
-    dc = abs(c - (s - rs * cp))
-    if dr < dc:
-        return fst[1] * (dc + 0.41421356237309515 * dr)
-    return fst[1] * (dr + 0.41421356237309515 * dc)
-
-
-@njit(cache=True)
-def _update_vertex(u, r, c, g, rhs, hk1, hk2, hn, pos, ist, fst):
-    """Queue u (padded (r, c)) with its key if inconsistent, take it out if consistent."""
-    gu = g[u]
-    ru = rhs[u]
-    if gu != ru:
-        m = min(gu, ru)
-        _q_set(hk1, hk2, hn, pos, ist, u, m + _h_start(ist, fst, r, c) + fst[0], m)
-    elif pos[u] >= 0:
-        _q_remove(hk1, hk2, hn, pos, ist, u)
-
-
-@njit(cache=True)
-def _best_rhs(u, g, wl, cp, res):
-    """min over neighbours v of c(u, v) + g(v) (inf for a lethal u)."""
-    wu = wl[u]
-    best = np.inf
-    if wu == np.inf:
-        return best
-    rd = res * 1.4142135623730951
-    for d in range(8):
-        v = u + _DR[d] * cp + _DC[d]
-        wv = wl[v]
-        if wv == np.inf:
-            continue
-        gv = g[v]
-        if gv == np.inf:
-            continue
-        if d & 1:  # diagonal: both side points must be passable
-            if wl[u + _DR[d] * cp] == np.inf or wl[u + _DC[d]] == np.inf:
-                continue
-            x = rd * (wu + wv) * 0.5 + gv
-        else:
-            x = res * (wu + wv) * 0.5 + gv
-        if x < best:
-            best = x
-    return best
-
-
-@njit(cache=True)
-def _dsl_init(g, rhs, hk1, hk2, hn, pos, ist, fst):
-    """Forget every g, rhs and queue entry; queue the goal."""
-    g[:] = np.inf
-    rhs[:] = np.inf
-    pos[:] = -1
-    ist[0] = 0
-    fst[0] = 0.0
-    goal = ist[2]
-    cp = ist[5]
-    rhs[goal] = 0.0
-    _update_vertex(goal, goal // cp, goal % cp, g, rhs, hk1, hk2, hn, pos, ist, fst)
-
-
-@njit(cache=True)
-def _dsl_rekey(g, rhs, hk1, hk2, hn, pos, ist, fst):
-    """Recompute every queued key with the current start and heuristic (km back to 0)."""
-    fst[0] = 0.0
-    cp = ist[5]
-    size = ist[0]
-    for i in range(size):
-        u = hn[i]
-        m = min(g[u], rhs[u])
-        r = u // cp
-        hk1[i] = m + _h_start(ist, fst, r, u - r * cp)
-        hk2[i] = m
-    for i in range(size // 2 - 1, -1, -1):
-        _hp_down(hk1, hk2, hn, pos, i, size)
-
-
-@njit(cache=True)
-def _dsl_touch(changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos, ist, fst, wl, leth, mark):
-    """Costs changed at ``changed`` (unpadded flat indices into ``weight``, ``lethal``).
-
-    Validates first (nothing is written when it fails), then copies the new costs and, when
-    ``repair``, recomputes rhs of every point whose edges changed (the 3 x 3 neighbourhood of
-    each changed point) and queues the inconsistent ones. Returns (status, lowest new weight):
-    status 0 ok, 1 an index outside the raster, 2 a weight not finite and > 0.
+    - ``_OP_INIT``: forget every g, rhs and queue entry; queue the goal.
+    - ``_OP_REKEY``: recompute every queued key with the current start and heuristic (km = 0).
+    - ``_OP_TOUCH``: costs changed at ``changed`` (unpadded flat indices into ``weight``,
+      ``lethal``). Validates first (nothing is written when it fails; status 1: an index outside
+      the raster, 2: a weight not finite and > 0), then copies the new costs (lowest: the
+      smallest new weight) and, when ``repair``, recomputes rhs of every point whose edges
+      changed (the 3 x 3 neighbourhood of each changed point) and queues the inconsistent ones.
+      A point that turned lethal is set to g = rhs = inf (no rhs depends on it).
+    - ``_OP_COMPUTE``: ComputeShortestPath (optimised D* Lite); expanded: points expanded.
     """
     rows = ist[3]
     cols = ist[4]
     cp = ist[5]
     goal = ist[2]
     res = fst[2]
-    n = rows * cols
-    lowest = np.inf
-    for p in changed:
-        if p < 0 or p >= n:
-            return 1, lowest
-        x = weight[p]
-        if not (x > 0.0 and x < np.inf):
-            return 2, lowest
-        if x < lowest:
-            lowest = x
-    for p in changed:
-        r = p // cols
-        q = (r + 1) * cp + p - r * cols + 1
-        leth[q] = lethal[p]
-        wl[q] = np.inf if lethal[p] else weight[p]
-    if not repair:
-        return 0, lowest
-    touched = np.empty(9 * len(changed), dtype=np.int64)
-    k = 0
-    for p in changed:
-        r = p // cols
-        q = (r + 1) * cp + p - r * cols + 1
-        for dr in range(-cp, 2 * cp, cp):
-            for dc in range(-1, 2):
-                u = q + dr + dc
-                if mark[u] == 0:
-                    mark[u] = 1
-                    touched[k] = u
-                    k += 1
-    for i in range(k):
-        u = touched[i]
-        mark[u] = 0
-        r = u // cp
-        c = u - r * cp
-        if r == 0 or r > rows or c == 0 or c > cols:  # border: never passable, never queued
-            continue
-        if u != goal:
-            if wl[u] == np.inf:  # lethal: no edges, so no rhs depends on g(u): consistent at inf
-                g[u] = np.inf
-                rhs[u] = np.inf
-            else:
-                rhs[u] = _best_rhs(u, g, wl, cp, res)
-        _update_vertex(u, r, c, g, rhs, hk1, hk2, hn, pos, ist, fst)
-    return 0, lowest
-
-
-@njit(cache=True)
-def _dsl_compute(g, rhs, hk1, hk2, hn, pos, ist, fst, wl):
-    """ComputeShortestPath (optimised D* Lite). Returns the number of points expanded."""
-    cp = ist[5]
-    goal = ist[2]
-    start = ist[1]
-    res = fst[2]
     rd = res * 1.4142135623730951
+    inf = np.inf
+
+    def hp_up(i):  # move slot i towards the root until its parent's key is not larger
+        k1 = hk1[i]
+        k2 = hk2[i]
+        n = hn[i]
+        while i > 0:
+            p = (i - 1) >> 1
+            p1 = hk1[p]
+            if k1 < p1 or (k1 == p1 and k2 < hk2[p]):
+                hk1[i] = p1
+                hk2[i] = hk2[p]
+                hn[i] = hn[p]
+                pos[hn[i]] = i
+                i = p
+            else:
+                break
+        hk1[i] = k1
+        hk2[i] = k2
+        hn[i] = n
+        pos[n] = i
+
+    def hp_down(i, size):  # move slot i towards the leaves until no child's key is smaller
+        k1 = hk1[i]
+        k2 = hk2[i]
+        n = hn[i]
+        while True:
+            m = 2 * i + 1
+            if m >= size:
+                break
+            m1 = hk1[m]
+            m2 = hk2[m]
+            if m + 1 < size:
+                r1 = hk1[m + 1]
+                if r1 < m1 or (r1 == m1 and hk2[m + 1] < m2):
+                    m += 1
+                    m1 = r1
+                    m2 = hk2[m]
+            if m1 < k1 or (m1 == k1 and m2 < k2):
+                hk1[i] = m1
+                hk2[i] = m2
+                hn[i] = hn[m]
+                pos[hn[i]] = i
+                i = m
+            else:
+                break
+        hk1[i] = k1
+        hk2[i] = k2
+        hn[i] = n
+        pos[n] = i
+
+    def q_set(u, k1, k2):  # queue u with key (k1, k2): insert, or move it to its new key
+        i = pos[u]
+        if i < 0:
+            i = ist[0]
+            ist[0] = i + 1
+            hk1[i] = k1
+            hk2[i] = k2
+            hn[i] = u
+            hp_up(i)
+        else:
+            o1 = hk1[i]
+            o2 = hk2[i]
+            if k1 != o1 or k2 != o2:
+                hk1[i] = k1
+                hk2[i] = k2
+                if k1 < o1 or (k1 == o1 and k2 < o2):
+                    hp_up(i)
+                else:
+                    hp_down(i, ist[0])
+
+    def q_remove(u):  # take the queued point u out of the queue
+        i = pos[u]
+        pos[u] = -1
+        size = ist[0] - 1
+        ist[0] = size
+        if i != size:
+            hk1[i] = hk1[size]
+            hk2[i] = hk2[size]
+            hn[i] = hn[size]
+            pos[hn[i]] = i
+            p = (i - 1) >> 1
+            if i > 0 and (hk1[i] < hk1[p] or (hk1[i] == hk1[p] and hk2[i] < hk2[p])):
+                hp_up(i)
+            else:
+                hp_down(i, size)
+
+    def h_start(r, c):  # octile heuristic between padded (r, c) and the start
+        dr = abs(r - ist[6])
+        dc = abs(c - ist[7])
+        if dr < dc:
+            return fst[1] * (dc + 0.41421356237309515 * dr)
+        return fst[1] * (dr + 0.41421356237309515 * dc)
+
+    def update_vertex(u, r, c):  # queue u (padded (r, c)) with its key if inconsistent, else unqueue
+        gu = g[u]
+        hu = rhs[u]
+        if gu != hu:
+            m = min(gu, hu)
+            q_set(u, m + h_start(r, c) + fst[0], m)
+        elif pos[u] >= 0:
+            q_remove(u)
+
+    def best_rhs(u):  # min over neighbours v of c(u, v) + g(v) (inf for a lethal u)
+        wu = wl[u]
+        best = inf
+        if wu != inf:
+            for d in range(8):
+                v = u + _DR[d] * cp + _DC[d]
+                wv = wl[v]
+                gv = g[v]
+                if wv == inf or gv == inf:
+                    continue
+                if d & 1:  # diagonal: both side points must be passable
+                    if wl[u + _DR[d] * cp] == inf or wl[u + _DC[d]] == inf:
+                        continue
+                    x = rd * (wu + wv) * 0.5 + gv
+                else:
+                    x = res * (wu + wv) * 0.5 + gv
+                if x < best:
+                    best = x
+        return best
+
+    if op == _OP_INIT:
+        g[:] = inf
+        rhs[:] = inf
+        pos[:] = -1
+        ist[0] = 0
+        fst[0] = 0.0
+        rhs[goal] = 0.0
+        r = goal // cp
+        update_vertex(goal, r, goal - r * cp)
+        return 0, 0.0, 0
+
+    if op == _OP_REKEY:
+        fst[0] = 0.0
+        size = ist[0]
+        for i in range(size):
+            u = hn[i]
+            m = min(g[u], rhs[u])
+            r = u // cp
+            hk1[i] = m + h_start(r, u - r * cp)
+            hk2[i] = m
+        for i in range(size // 2 - 1, -1, -1):
+            hp_down(i, size)
+        return 0, 0.0, 0
+
+    if op == _OP_TOUCH:
+        n = rows * cols
+        lowest = inf
+        for p in changed:
+            if p < 0 or p >= n:
+                return 1, lowest, 0
+            x = weight[p]
+            if not (x > 0.0 and x < inf):
+                return 2, lowest, 0
+            if x < lowest:
+                lowest = x
+        m = len(changed)
+        touched = np.empty(9 * m, dtype=np.int64)
+        tr = np.empty(9 * m, dtype=np.int64)  # padded row and column of each touched point
+        tc = np.empty(9 * m, dtype=np.int64)
+        k = 0
+        for p in changed:
+            r = p // cols
+            c = p - r * cols
+            q = (r + 1) * cp + c + 1
+            leth[q] = lethal[p]
+            wl[q] = inf if lethal[p] else weight[p]
+            if not repair:
+                continue
+            for dr in range(-1, 2):
+                for dc in range(-1, 2):
+                    u = q + dr * cp + dc
+                    if mark[u] == 0:
+                        mark[u] = 1
+                        touched[k] = u
+                        tr[k] = r + 1 + dr
+                        tc[k] = c + 1 + dc
+                        k += 1
+        for i in range(k):
+            u = touched[i]
+            mark[u] = 0
+            r = tr[i]
+            c = tc[i]
+            if r == 0 or r > rows or c == 0 or c > cols:  # border: never passable, never queued
+                continue
+            if u != goal:
+                if wl[u] == inf:  # lethal: no edges, so no rhs depends on g(u): consistent at inf
+                    g[u] = inf
+                    rhs[u] = inf
+                else:
+                    rhs[u] = best_rhs(u)
+            update_vertex(u, r, c)
+        return 0, lowest, 0
+
+    # _OP_COMPUTE
+    start = ist[1]
     expanded = 0
     while ist[0] > 0:
         gs = g[start]
-        rs = rhs[start]
-        ms = min(gs, rs)
+        hs = rhs[start]
+        ms = min(gs, hs)
         ks1 = ms + fst[0]  # h(start, start) = 0
         t1 = hk1[0]
         t2 = hk2[0]
-        if not (t1 < ks1 or (t1 == ks1 and t2 < ms) or rs > gs):
+        if not (t1 < ks1 or (t1 == ks1 and t2 < ms) or hs > gs):
             break
         u = hn[0]
         ru = u // cp
@@ -468,57 +445,81 @@ def _dsl_compute(g, rhs, hk1, hk2, hn, pos, ist, fst, wl):
         gu = g[u]
         hu = rhs[u]
         mu = min(gu, hu)
-        n1 = mu + _h_start(ist, fst, ru, cu) + fst[0]
+        n1 = mu + h_start(ru, cu) + fst[0]
         if t1 < n1 or (t1 == n1 and t2 < mu):  # the key was a lower bound: re-key in place
             hk1[0] = n1
             hk2[0] = mu
-            _hp_down(hk1, hk2, hn, pos, 0, ist[0])
+            hp_down(0, ist[0])
             continue
         expanded += 1
         wu = wl[u]
         if gu > hu:  # overconsistent: g drops to rhs, neighbours may now go through u
             g[u] = hu
-            _q_remove(hk1, hk2, hn, pos, ist, u)
+            q_remove(u)
             for d in range(8):
                 s = u + _DR[d] * cp + _DC[d]
                 ws = wl[s]
-                if ws == np.inf or s == goal:
+                if ws == inf or s == goal:
                     continue
                 if d & 1:
-                    if wl[u + _DR[d] * cp] == np.inf or wl[u + _DC[d]] == np.inf:
+                    if wl[u + _DR[d] * cp] == inf or wl[u + _DC[d]] == inf:
                         continue
                     x = rd * (ws + wu) * 0.5 + hu
                 else:
                     x = res * (ws + wu) * 0.5 + hu
                 if x < rhs[s]:
                     rhs[s] = x
-                    _update_vertex(s, ru + _DR[d], cu + _DC[d], g, rhs, hk1, hk2, hn, pos, ist, fst)
+                    update_vertex(s, ru + _DR[d], cu + _DC[d])
         else:  # underconsistent: g goes to inf, the neighbours that relied on u look again
-            g[u] = np.inf
-            if wu != np.inf:
+            g[u] = inf
+            if wu != inf:
                 for d in range(8):
                     s = u + _DR[d] * cp + _DC[d]
                     ws = wl[s]
-                    if ws == np.inf or s == goal:
+                    if ws == inf or s == goal:
                         continue
                     if d & 1:
-                        if wl[u + _DR[d] * cp] == np.inf or wl[u + _DC[d]] == np.inf:
+                        if wl[u + _DR[d] * cp] == inf or wl[u + _DC[d]] == inf:
                             continue
                         x = rd * (ws + wu) * 0.5 + gu
                     else:
                         x = res * (ws + wu) * 0.5 + gu
                     if rhs[s] == x:
-                        rhs[s] = _best_rhs(s, g, wl, cp, res)
-                        _update_vertex(s, ru + _DR[d], cu + _DC[d], g, rhs, hk1, hk2, hn, pos, ist, fst)
-            _update_vertex(u, ru, cu, g, rhs, hk1, hk2, hn, pos, ist, fst)
-    return expanded
+                        rhs[s] = best_rhs(s)
+                        update_vertex(s, ru + _DR[d], cu + _DC[d])
+            update_vertex(u, ru, cu)
+    return 0, 0.0, expanded
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
+
+_NO_INDEX = np.empty(0, dtype=np.int64)
+_NO_WEIGHT = _read_only(np.empty(0))
+_NO_FLAG = _read_only(np.empty(0, dtype=bool))
+
+
+def _dsl_touch(changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos, ist, fst, wl, leth, mark):
+    """``_dsl_run(_OP_TOUCH)``: returns (status, lowest new weight)."""
+    status, lowest, _ = _dsl_run(_OP_TOUCH, changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos,
+                                 ist, fst, wl, leth, mark)
+    return status, lowest
+
+
+def _dsl_compute(g, rhs, hk1, hk2, hn, pos, ist, fst, wl, leth, mark):
+    """``_dsl_run(_OP_COMPUTE)``: returns the number of points expanded."""
+    return _dsl_run(_OP_COMPUTE, _NO_INDEX, _NO_WEIGHT, _NO_FLAG, True, g, rhs, hk1, hk2, hn, pos, ist, fst,
+                    wl, leth, mark)[2]
 
 
 @njit(cache=True)
 def _extract(g, wl, start, goal, rows, cols, res):
     """Greedy descent of c + g from padded start to padded goal.
 
-    Returns (path as padded flat indices, path as unpadded (k, 2) row/col, cost, ok).
+    Returns (path as unpadded (k, 2) row/col, cost, ok).
     """
     cp = cols + 2
     rd = res * 1.4142135623730951
@@ -571,13 +572,12 @@ def _extract(g, wl, start, goal, rows, cols, res):
         prev_d = best_d
         path[k] = cur
         k += 1
-    flat = path[:k].copy()
     rc = np.empty((k, 2), dtype=np.int64)
     for i in range(k):
-        r = flat[i] // cp
+        r = path[i] // cp
         rc[i, 0] = r - 1
-        rc[i, 1] = flat[i] - r * cp - 1
-    return flat, rc, cost, ok
+        rc[i, 1] = path[i] - r * cp - 1
+    return rc, cost, ok
 
 
 # ---- A* ------------------------------------------------------------------------------------
@@ -688,23 +688,33 @@ def _segment(r0, c0, r1, c1, w, lethal, cols):
 
 
 @njit(cache=True)
-def _waypoints(path, w, lethal, cols, res, tol):
-    """Indices into ``path`` of the kept waypoints (see the module docstring)."""
-    k = len(path)
+def _waypoints(path_rc, w, lethal, cols, off, res, tol):
+    """Indices into ``path_rc`` of the kept waypoints (see the module docstring).
+
+    ``path_rc``: (k, 2) raster (row, col); point (r, c) is ``(r + off) * cols + c + off`` in the
+    flat ``w`` and ``lethal`` (off = 1 and cols = the padded width for the planner's state).
+    """
+    k = len(path_rc)
+    rr = np.empty(k, dtype=np.int64)
+    cc = np.empty(k, dtype=np.int64)
+    for i in range(k):
+        rr[i] = path_rc[i, 0] + off
+        cc[i] = path_rc[i, 1] + off
     prefix = np.zeros(k)
+    rd = res * 1.4142135623730951
     for i in range(1, k):
-        prefix[i] = prefix[i - 1] + _edge_cost(path[i - 1] // cols, path[i - 1] % cols,
-                                               path[i] // cols, path[i] % cols, w, lethal, cols, res)
+        wa = w[rr[i - 1] * cols + cc[i - 1]]
+        wb = w[rr[i] * cols + cc[i]]
+        if rr[i] != rr[i - 1] and cc[i] != cc[i - 1]:
+            prefix[i] = prefix[i - 1] + rd * (wa + wb) * 0.5
+        else:
+            prefix[i] = prefix[i - 1] + res * (wa + wb) * 0.5
     turns = np.empty(k, dtype=np.int64)
     nt = 0
     turns[nt] = 0
     nt += 1
     for i in range(1, k - 1):
-        a0 = path[i - 1]
-        a1 = path[i]
-        a2 = path[i + 1]
-        if (a1 // cols - a0 // cols != a2 // cols - a1 // cols
-                or a1 % cols - a0 % cols != a2 % cols - a1 % cols):
+        if rr[i] - rr[i - 1] != rr[i + 1] - rr[i] or cc[i] - cc[i - 1] != cc[i + 1] - cc[i]:
             turns[nt] = i
             nt += 1
     if k > 1:
@@ -719,12 +729,8 @@ def _waypoints(path, w, lethal, cols, res, tol):
     while t < nt - 1:
         ia = turns[a]
         ib = turns[t + 1]
-        ra = path[ia] // cols
-        ca = path[ia] % cols
-        rb = path[ib] // cols
-        cb = path[ib] % cols
-        hit, mean_w = _segment(ra, ca, rb, cb, w, lethal, cols)
-        length = res * np.sqrt(float((rb - ra) ** 2 + (cb - ca) ** 2))
+        hit, mean_w = _segment(rr[ia], cc[ia], rr[ib], cc[ib], w, lethal, cols)
+        length = res * np.sqrt(float((rr[ib] - rr[ia]) ** 2 + (cc[ib] - cc[ia]) ** 2))
         if hit or length * mean_w > (1.0 + tol) * (prefix[ib] - prefix[ia]):
             keep[nk] = turns[t]
             nk += 1
@@ -781,20 +787,15 @@ def waypoints(path_rc: np.ndarray, weight: np.ndarray, lethal: np.ndarray, resol
     np.ndarray
         (m, 2) int64 rows of ``path_rc``, first the start, last the goal.
     """
-    cols = weight.shape[1]
-    flat = (path_rc[:, 0] * cols + path_rc[:, 1]).astype(np.int64)
-    keep = _waypoints(flat, _writable(weight, np.float64).ravel(), _writable(lethal, bool).ravel(),
-                      cols, float(resolution_m), float(cost_tolerance))
-    return np.asarray(path_rc, dtype=np.int64)[keep]
+    path_rc = np.ascontiguousarray(path_rc, dtype=np.int64)
+    keep = _waypoints(path_rc, _writable(weight, np.float64).ravel(), _writable(lethal, bool).ravel(),
+                      weight.shape[1], 0, float(resolution_m), float(cost_tolerance))
+    return path_rc[keep]
 
 
-def _make_plan(flat_path, cost, expanded, w, lethal, shape, res, tol, path_rc=None) -> Plan:
-    """Waypoints and the Plan. ``flat_path`` indexes ``w``, ``lethal`` of ``shape`` (the padded
-    raster for the planner, which passes its unpadded ``path_rc``)."""
-    cols = shape[1]
-    if path_rc is None:
-        path_rc = np.stack([flat_path // cols, flat_path % cols], axis=1).astype(np.int64)
-    keep = _waypoints(flat_path, w, lethal, cols, res, tol)
+def _make_plan(path_rc, cost, expanded, w, lethal, cols, off, res, tol) -> Plan:
+    """Waypoints (``w``, ``lethal`` flat, point (r, c) at ``(r + off) * cols + c + off``) and the Plan."""
+    keep = _waypoints(path_rc, w, lethal, cols, off, res, tol)
     return Plan(path_rc=path_rc, cost=float(cost), waypoints_rc=path_rc[keep], expanded=int(expanded))
 
 
@@ -828,7 +829,8 @@ def astar(weight: np.ndarray, lethal: np.ndarray, start_rc: tuple[int, int], goa
     path, cost, expanded, found = _astar(w, leth, s, t, shape[0], shape[1], float(resolution_m), hscale)
     if not found:
         return NoPath("unreachable", int(expanded))
-    return _make_plan(path, cost, expanded, w, leth, shape, float(resolution_m), cost_tolerance)
+    path_rc = np.stack([path // shape[1], path % shape[1]], axis=1).astype(np.int64)
+    return _make_plan(path_rc, cost, expanded, w, leth, shape[1], 0, float(resolution_m), cost_tolerance)
 
 
 class IncrementalPlanner:
@@ -876,7 +878,7 @@ class IncrementalPlanner:
         self._hk2 = np.empty(n)
         self._hn = np.empty(n, dtype=np.int32)
         goal = self._pad(self.goal_rc) if _inside(self.goal_rc, shape) else -1
-        self._ist = np.array([0, -1, goal, rows, cols, cp], dtype=np.int64)
+        self._ist = np.array([0, -1, goal, rows, cols, cp, -1, -1], dtype=np.int64)
         self._fst = np.array([0.0, self._h_scale(), self.resolution_m])
         self._initialised = False
         self.resets = 0
@@ -894,8 +896,12 @@ class IncrementalPlanner:
     def _h_scale(self) -> float:
         return self.resolution_m * self._h_weight * _H_SHRINK
 
+    def _run(self, op: int) -> None:
+        _dsl_run(op, _NO_INDEX, _NO_WEIGHT, _NO_FLAG, True, self._g, self._rhs, self._hk1, self._hk2,
+                 self._hn, self._pos, self._ist, self._fst, self._wl, self._leth, self._mark)
+
     def _rekey(self) -> None:
-        _dsl_rekey(self._g, self._rhs, self._hk1, self._hk2, self._hn, self._pos, self._ist, self._fst)
+        self._run(_OP_REKEY)
 
     @property
     def h_weight(self) -> float:
@@ -913,12 +919,12 @@ class IncrementalPlanner:
         weight, lethal : np.ndarray
             The new full cost arrays, shape (rows, cols); only the listed points are read.
         """
-        idx = np.asarray(changed_flat_indices, dtype=np.int64).reshape(-1)
+        idx = _writable(changed_flat_indices, np.int64).reshape(-1)
         if idx.size == 0:
             return
         n = self.shape[0] * self.shape[1]
-        w = np.asarray(weight, dtype=np.float64).reshape(-1)
-        leth = np.asarray(lethal, dtype=bool).reshape(-1)
+        w = _read_only(np.asarray(weight, dtype=np.float64).reshape(-1))  # one compiled signature
+        leth = _read_only(np.asarray(lethal, dtype=bool).reshape(-1))
         if w.size != n or leth.size != n:
             raise ValueError(f"weight and lethal must have {n} points")
         status, lowest = _dsl_touch(idx, w, leth, self._initialised, self._g, self._rhs, self._hk1,
@@ -934,9 +940,15 @@ class IncrementalPlanner:
             if self._initialised:
                 self._rekey()
 
-    def _reset(self, start: int) -> None:
+    def _set_start(self, start: int) -> None:
+        cp = self.shape[1] + 2
         self._ist[1] = start
-        _dsl_init(self._g, self._rhs, self._hk1, self._hk2, self._hn, self._pos, self._ist, self._fst)
+        self._ist[6] = start // cp
+        self._ist[7] = start % cp
+
+    def _reset(self, start: int) -> None:
+        self._set_start(start)
+        self._run(_OP_INIT)
         self._initialised = True
 
     def plan(self, start_rc: tuple[int, int]) -> Plan | NoPath:
@@ -954,7 +966,7 @@ class IncrementalPlanner:
             prev = int(ist[1])
             dr, dc = abs(prev // cp - start // cp), abs(prev % cp - start % cp)
             fst[0] += fst[1] * (max(dr, dc) + 0.41421356237309515 * min(dr, dc))
-            ist[1] = start
+            self._set_start(start)
             if fst[0] > _KM_REKEY_STEPS * fst[1]:
                 self._rekey()
         if self._leth[start]:
@@ -964,18 +976,17 @@ class IncrementalPlanner:
         expanded = 0
         for attempt in range(2):
             expanded += int(_dsl_compute(self._g, self._rhs, self._hk1, self._hk2, self._hn, self._pos,
-                                         ist, fst, self._wl))
+                                         ist, fst, self._wl, self._leth, self._mark))
             if start == goal:
-                flat, rc, cost, ok = (np.array([start], dtype=np.int64),
-                                      np.array([start_rc], dtype=np.int64), 0.0, True)
+                rc, cost, ok = np.array([start_rc], dtype=np.int64), 0.0, True
             elif min(self._g[start], self._rhs[start]) == np.inf:
                 return NoPath("unreachable", expanded)
             else:
-                flat, rc, cost, ok = _extract(self._g, self._wl, start, goal, self.shape[0],
-                                              self.shape[1], self.resolution_m)
+                rc, cost, ok = _extract(self._g, self._wl, start, goal, self.shape[0], self.shape[1],
+                                        self.resolution_m)
             if ok:
-                return _make_plan(flat, cost, expanded, self._wl, self._leth, (self.shape[0] + 2, cp),
-                                  self.resolution_m, self.cost_tolerance, rc)
+                return _make_plan(rc, cost, expanded, self._wl, self._leth, cp, 1, self.resolution_m,
+                                  self.cost_tolerance)
             self.resets += 1  # numerically stuck descent: restart the search from scratch
             self._reset(start)
         raise PlanningError("D* Lite path extraction failed twice")
