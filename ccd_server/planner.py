@@ -43,7 +43,8 @@ arrays owned by the planner; a lethal point stores weight inf, so neighbour loop
 bounds checks nor a separate lethal lookup. A point that turns lethal has no edges, so no rhs
 depends on its g: :meth:`IncrementalPlanner.update` sets its g and rhs to inf at once (it is
 consistent, and the search does not have to expand it). All hot loops are the numba
-``@njit(cache=True)`` kernels below; the Python layer only validates and packages results.
+``@njit(cache=True)`` kernels below (D* Lite's in one function, ``_dsl_run``: see the note above
+it); the Python layer only validates and packages results.
 
 Waypoints (:func:`waypoints`): the raster path is cut at its turning points, then turning points
 are dropped greedily (string pulling) from the current anchor a: turning point ``t_k`` is dropped
@@ -861,6 +862,8 @@ class IncrementalPlanner:
         self._h_weight = float(w.min())
         cp = cols + 2
         n = (rows + 2) * cp
+        if n >= 2**31:
+            raise ValueError(f"raster {shape} too large for the planner's int32 queue slots")
         # padded state (see "D* Lite" above the kernels): border points are lethal
         self._leth = np.ones((rows + 2, cp), dtype=bool)
         self._leth[1:-1, 1:-1] = leth.reshape(shape)
