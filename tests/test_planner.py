@@ -190,8 +190,8 @@ def test_change_outside_the_search_focus_costs_no_expansion():
     dsl = IncrementalPlanner(w, leth, (20, 39))
     before = dsl.plan((20, 10))
     rows = np.arange(40 * 40) // 40
-    queued = dsl._inner(dsl._pos) >= 0
-    front = np.flatnonzero(queued.ravel() & np.isfinite(dsl._inner(dsl._rhs)).ravel() & (np.abs(rows - 20) > 3))
+    queued = (dsl._inner(dsl._pos) >= 0).ravel()
+    front = np.flatnonzero(queued & np.isfinite(dsl._inner(dsl._rhs)).ravel() & (np.abs(rows - 20) > 3))
     assert front.size > 0
     w.flat[front] = 3.0
     dsl.update(front, w, leth)
