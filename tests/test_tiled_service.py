@@ -166,8 +166,8 @@ async def test_a_dead_worker_leaves_its_tile_indeterminate_and_a_restart_refills
         node.tick()
         await asyncio.sleep(0.02)
     await wait_for(lambda: h.ccd.sets(right).I.mean() < 0.9, what="the right tile has evidence")
-    t0 = time.monotonic()
     await h.stop_worker("r0c1")
+    t0 = time.monotonic()  # its session is closed: from here the coordinator must notice
     await wait_for(lambda: "r0c1" not in h.ccd.workers_alive and (h.ccd.sets(right).I == 1.0).all(),
                    timeout_s=3.0, what="the right tile is indeterminate")
     assert time.monotonic() - t0 < 2.0
