@@ -110,6 +110,18 @@ def _memberships(rh, r, occ, k_e, k_o, dr, w):
     return 0.0, 0.0
 
 
+@njit(cache=True, inline="always")
+def _first_at_or_beyond(rho, lo, hi, x):
+    """The first entry in ``lo:hi`` with ``rho >= x`` (a sensor's entries are sorted by rho)."""
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if rho[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
 @njit(cache=True)
 def _contribute_sum(s, r, sign, union, st, cone, par):
     """dombi / algebraic sum: add (sign=+1) or subtract (sign=-1) phi of reading r of sensor s."""
@@ -119,14 +131,15 @@ def _contribute_sum(s, r, sign, union, st, cone, par):
     r, occ = _decode(r, max_range[s])
     stop = r + dr if occ else r
     near = r - dr
-    for k in range(offsets[s], offsets[s + 1]):
+    lo, hi = offsets[s], offsets[s + 1]
+    band = _first_at_or_beyond(rho, lo, hi, near)
+    for k in range(lo, band):  # in front of the echo band: E = k_e * weight, precomputed
+        t[points[k], 0] += sign * front[k]  # (no rho read: the walk streams less memory)
+    for k in range(band, hi):
         rh = rho[k]
         if rh >= stop:
             break
         p = points[k]
-        if rh < near:  # in front of the echo band: E = k_e * weight, precomputed
-            t[p, 0] += sign * front[k]
-            continue
         w = weight[k]
         q = (r - rh) / dr
         q2 = q * q
@@ -390,7 +403,9 @@ class FuzzyMap(_WindowedMapViews):
             owner = c.entry_sensor
         else:
             inv_off = inv_ent = owner = np.zeros(1, dtype=np.int64)
-        self._cone = (c.offsets, c.points, c.rho, c.weight, front, c.max_range_m,
+        # the kernels' copy of the point indices is int32 where it fits: less memory to stream
+        points = c.points.astype(np.int32) if c.n_points < 2**31 else c.points
+        self._cone = (c.offsets, points, c.rho, c.weight, front, c.max_range_m,
                       inv_off, inv_ent, owner, c.bbox)
         jump = _NO_JUMP if aggregation.drop_on_jump_m is None else float(aggregation.drop_on_jump_m)
         self._par = (float(model.k_e), float(model.k_o), float(model.delta_r_m), float(lam),
