@@ -201,14 +201,15 @@ def run(quick: bool) -> dict:
     from ccd_server.config import load_config
 
     cfg = load_config(CONFIG)
-    repeats = 1 if quick else 3
+    repeats = 1 if quick else 5
     rounds = 600 if quick else 1500
     say(NAME, f"simulating {PHYSICS_ROUNDS} rounds of the paper's sensors")
     physics = _simulate(cfg, PHYSICS_ROUNDS)
     results: dict[str, list[dict]] = {label: [] for label, _ in MODES}
     with tempfile.TemporaryDirectory(prefix="wsn-bench-scaleout-") as tmp:
         for rep in range(repeats):
-            for label, mode in MODES:  # interleaved, so slow phases of the machine hit every mode
+            # interleaved, and in alternating order, so slow phases of the machine hit every mode
+            for label, mode in (MODES if rep % 2 == 0 else MODES[::-1]):
                 r = one_run(mode, rounds, physics, Path(tmp), f"{mode or 'single'}_r{rep}")
                 say(NAME, f"run {rep + 1}/{repeats}, {label}: {r['rate']:,.0f} readings/s "
                           f"({r['distinct']:,} readings, {r['deliveries']:,} deliveries, {r['total_s']:.2f} s, "
@@ -229,15 +230,20 @@ def run(quick: bool) -> dict:
                      f"{equal[label]}/{len(rs)}", sum(r["rejected"] + r["dropped"] for r in rs),
                      f"{sum(r['accounted_ok'] for r in rs)}/{len(rs)}"])
     two = median([r["rate"] for r in results[MODES[2][0]]])
+    # each repetition's two runs are neighbours in time: their ratio sees the same machine load
+    paired = [b["rate"] / a["rate"] for a, b in zip(results[MODES[1][0]], results[MODES[2][0]])]
     n_runs = sum(len(rs) for rs in results.values())
     targets = [
-        target("2 workers / 1 worker, ingest", two / one if one else 0.0, ">=", 1.7, "x"),
+        target("2 workers / 1 worker, ingest (median of per-repetition ratios)", median(paired), ">=", 1.7, "x"),
         target("runs whose map equals the single process's, bit for bit", sum(equal.values()), "==", n_runs),
         target("runs where every worker received and applied exactly its routed readings",
                sum(r["accounted_ok"] for rs in results.values() for r in rs), "==", n_runs),
     ]
-    notes = [f"{CONFIG.name}: 1600 sensors, 200 x 200 raster; {rounds} rounds ({rounds * 1600:,} readings less "
-             f"simulated dropouts) per run, {BATCH} readings per sample, {repeats} runs per mode, interleaved",
+    notes = [f"2 workers / 1 worker: {median(paired):.2f}x as the median of each repetition's ratio "
+             f"({', '.join(f'{x:.2f}' for x in paired)}), {two / one if one else 0.0:.2f}x as the ratio of "
+             "the medians",
+             f"{CONFIG.name}: 1600 sensors, 200 x 200 raster; {rounds} rounds ({rounds * 1600:,} readings less "
+             f"simulated dropouts) per run, {BATCH} readings per sample, {repeats} runs per mode, interleaved in alternating order",
              "'deliveries per reading': a sensor whose cone crosses the tile border is sent to, and applied by, "
              "both tiles",
              "'about twice' is read as >= 1.7x: the machine's 2 cores also run the coordinator (stitching "
