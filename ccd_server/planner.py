@@ -335,22 +335,25 @@ def _dsl_run(op, changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos, ist
         elif pos[u] >= 0:
             q_remove(u)
 
+    def edge(u, wu, d):  # c(u, neighbour d) for u of weight wu; inf when there is no edge
+        ws = wl[u + _DR[d] * cp + _DC[d]]
+        if ws == inf:
+            return inf
+        if d & 1:  # diagonal: both side points must be passable
+            if wl[u + _DR[d] * cp] == inf or wl[u + _DC[d]] == inf:
+                return inf
+            return rd * (ws + wu) * 0.5
+        return res * (ws + wu) * 0.5
+
     def best_rhs(u):  # min over neighbours v of c(u, v) + g(v) (inf for a lethal u)
         wu = wl[u]
         best = inf
         if wu != inf:
             for d in range(8):
-                v = u + _DR[d] * cp + _DC[d]
-                wv = wl[v]
-                gv = g[v]
-                if wv == inf or gv == inf:
+                gv = g[u + _DR[d] * cp + _DC[d]]
+                if gv == inf:
                     continue
-                if d & 1:  # diagonal: both side points must be passable
-                    if wl[u + _DR[d] * cp] == inf or wl[u + _DC[d]] == inf:
-                        continue
-                    x = rd * (wu + wv) * 0.5 + gv
-                else:
-                    x = res * (wu + wv) * 0.5 + gv
+                x = edge(u, wu, d) + gv
                 if x < best:
                     best = x
         return best
@@ -459,15 +462,10 @@ def _dsl_run(op, changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos, ist
             q_remove(u)
             for d in range(8):
                 s = u + _DR[d] * cp + _DC[d]
-                ws = wl[s]
-                if ws == inf or s == goal:
+                c = edge(u, wu, d)
+                if c == inf or s == goal:
                     continue
-                if d & 1:
-                    if wl[u + _DR[d] * cp] == inf or wl[u + _DC[d]] == inf:
-                        continue
-                    x = rd * (ws + wu) * 0.5 + hu
-                else:
-                    x = res * (ws + wu) * 0.5 + hu
+                x = c + hu
                 if x < rhs[s]:
                     rhs[s] = x
                     update_vertex(s, ru + _DR[d], cu + _DC[d])
@@ -476,15 +474,10 @@ def _dsl_run(op, changed, weight, lethal, repair, g, rhs, hk1, hk2, hn, pos, ist
             if wu != inf:
                 for d in range(8):
                     s = u + _DR[d] * cp + _DC[d]
-                    ws = wl[s]
-                    if ws == inf or s == goal:
+                    c = edge(u, wu, d)
+                    if c == inf or s == goal:
                         continue
-                    if d & 1:
-                        if wl[u + _DR[d] * cp] == inf or wl[u + _DC[d]] == inf:
-                            continue
-                        x = rd * (ws + wu) * 0.5 + gu
-                    else:
-                        x = res * (ws + wu) * 0.5 + gu
+                    x = c + gu
                     if rhs[s] == x:
                         rhs[s] = best_rhs(s)
                         update_vertex(s, ru + _DR[d], cu + _DC[d])
