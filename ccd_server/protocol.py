@@ -110,11 +110,7 @@ class Keys:
 
     def tile_of(self, key: str) -> str:
         """The tile id in ``prefix/ccd/tiles/{id}/...`` keys."""
-        parts = str(key).split("/")
-        n = len(self.prefix.split("/"))
-        if len(parts) < n + 4 or parts[n:n + 2] != ["ccd", "tiles"]:
-            raise MessageError(f"not a tile key: {key}")
-        return parts[n + 2]
+        return self._id_after(key, ("ccd", "tiles"), "tile")
 
     def last_segment(self, key: str) -> str:
         """The id in ``prefix/kind/{id}`` keys."""
@@ -122,11 +118,16 @@ class Keys:
 
     def robot_of(self, key: str) -> str:
         """The robot id in ``prefix/robots/{id}/...`` keys."""
+        return self._id_after(key, ("robots",), "robot")
+
+    def _id_after(self, key: str, levels: tuple[str, ...], kind: str) -> str:
+        """The id in ``prefix/{levels}/{id}/...`` keys (at least one level after the id)."""
         parts = str(key).split("/")
-        n = len(self.prefix.split("/"))
-        if len(parts) < n + 3 or parts[:n] != self.prefix.split("/") or parts[n] != "robots":
-            raise MessageError(f"not a robot key: {key}")
-        return parts[n + 1]
+        pre = self.prefix.split("/")
+        n, m = len(pre), len(pre) + len(levels)
+        if len(parts) < m + 2 or parts[:n] != pre or parts[n:m] != list(levels):
+            raise MessageError(f"not a {kind} key: {key}")
+        return parts[m]
 
 
 # --------------------------------------------------------------------------------------------
