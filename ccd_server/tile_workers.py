@@ -13,7 +13,7 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from .config import ScenarioConfig, dump_config
 from .tiling import TileLayout
@@ -28,7 +28,6 @@ class _Worker:
     tile_id: str
     proc: subprocess.Popen
     restarts: int = 0
-    started: float = field(default_factory=time.monotonic)
 
 
 class WorkerPool:
@@ -73,7 +72,6 @@ class WorkerPool:
             log.error("tile worker %s exited with status %d: restart %d of %d", w.tile_id, code,
                       w.restarts, self.cfg.ccd.worker_restarts)
             w.proc = self._spawn(w.tile_id)
-            w.started = time.monotonic()
 
     def stop(self) -> None:
         for w in self.workers.values():
@@ -87,10 +85,6 @@ class WorkerPool:
                 log.warning("tile worker %s did not stop, killing it", w.tile_id)
                 w.proc.kill()
                 w.proc.wait()
-
-    @property
-    def pids(self) -> dict[str, int]:
-        return {tid: w.proc.pid for tid, w in self.workers.items()}
 
 
 __all__ = ["WorkerPool"]
