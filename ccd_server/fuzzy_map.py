@@ -431,10 +431,14 @@ class FuzzyMap(_WindowedMapViews):
         """(rows*cols,) float64: transformed occupied evidence of every point (a copy)."""
         return self._t[:, 1] / self.scale
 
-    def _transformed(self, region: DirtyRegion | None) -> tuple[np.ndarray, np.ndarray]:
+    def sums(self, region: DirtyRegion | None = None) -> np.ndarray:
+        """The fixed-point sums (rows, cols, 2) int64 of a region or the whole raster (a view):
+        what a tile worker sends its coordinator (``stitched_map``)."""
         t = self._t.reshape(self.shape + (2,))
-        if region is not None:
-            t = t[region.slices]
+        return t if region is None else t[region.slices]
+
+    def _transformed(self, region: DirtyRegion | None) -> tuple[np.ndarray, np.ndarray]:
+        t = self.sums(region)
         return t[..., 0] / self.scale, t[..., 1] / self.scale
 
     def _acc(self) -> np.ndarray:

@@ -44,7 +44,60 @@ MAX_READINGS_PER_STEP = 50_000  # readings applied per event-loop step
 TILING_REPEAT_S = 1.0  # the routing announcement (ccd/tiling) is repeated this often
 
 
-class MapService:
+class MapFeed:
+    """The shell both map services share (``MapService`` and the tiled CCD's coordinator,
+    ``tiled_service.TiledMapService``): map-change listeners, the rate-bounded
+    ``ccd/map/updates`` publications, queryable replies computed on the loop, and task shutdown.
+    A subclass provides ``cfg``, ``grid``, ``version``, ``sets(region)`` and ``_update_pub``."""
+
+    def __init__(self) -> None:
+        self.map_listeners: list[Callable[[DirtyRegion], None]] = []
+        self._pending_update = DirtyRegion.none()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._tasks: list[asyncio.Task] = []
+        self._update_pub = None
+
+    def _changed(self, dirty: DirtyRegion) -> None:
+        if dirty.is_empty:
+            return
+        self._pending_update = self._pending_update.union(dirty)
+        for fn in self.map_listeners:
+            fn(dirty)
+
+    async def _publish_loop(self) -> None:
+        period = self.cfg.ccd.update_publish_interval_s
+        while True:
+            await asyncio.sleep(period)
+            region, self._pending_update = self._pending_update, DirtyRegion.none()
+            if not region.is_empty:
+                msg = map_update(self.version, region, self.grid, self.sets(region).S)
+                self._update_pub.put(msg.to_bytes())
+
+    def _in_loop(self, fn: Callable[[], bytes]) -> bytes:
+        """Run ``fn`` on the event loop and wait for it (bounded): from a Zenoh queryable thread,
+        so a reply never sees a half-applied burst."""
+        async def call():
+            return fn()
+        fut = asyncio.run_coroutine_threadsafe(call(), self._loop)
+        return fut.result(timeout=QUERY_REPLY_TIMEOUT_S)
+
+    def _spawn(self, fn, *args) -> None:
+        """Run a blocking call (a Zenoh ``get``) in the default executor, off the loop."""
+        async def run():
+            await self._loop.run_in_executor(None, fn, *args)
+        asyncio.ensure_future(run())
+
+    async def _stop_tasks(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            try:
+                await t
+            except (asyncio.CancelledError, Exception):
+                pass
+
+
+class MapService(MapFeed):
     """The whole map in one process, or with ``tile`` one worker of a tiled CCD: then it takes
     readings from its tile's key, publishes its fixed-point sums and status for the coordinator
     (``tiled_service``) instead of serving ``ccd/map`` and ``ccd/status``, and learns the robots
@@ -52,20 +105,16 @@ class MapService:
 
     def __init__(self, cfg: ScenarioConfig, bus: Bus, *, with_baselines: bool = True,
                  tile: Tile | None = None) -> None:
+        super().__init__()
         self.cfg = cfg
         self.bus = bus
         self.keys = Keys(cfg.network.prefix)
         self.tile = tile
         self.core = MapCore(cfg, with_baselines=with_baselines, tile=tile)
-        self.map_listeners: list[Callable[[DirtyRegion], None]] = []
         self.robot_ids: Callable[[], list[str]] = lambda: []
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._readings: AsyncInbox | None = None
         self._control: AsyncInbox | None = None
         self._shed: collections.deque = collections.deque()  # batches refused under overload
-        self._pending_update = DirtyRegion.none()
-        self._tasks: list[asyncio.Task] = []
-        self._update_pub = None
         self._status_pub = None
         self._backlog: collections.deque = collections.deque()  # drained, not yet applied
         self._backlog_scheduled = False
@@ -104,9 +153,9 @@ class MapService:
         self._tasks += [asyncio.create_task(self._expire_loop(), name="expire"),
                         asyncio.create_task(publish(), name="updates")]
         # a CCD that starts after the nodes learns their placements by asking
-        self._spawn_query(k.sensors_all)
+        self._spawn(self._ask_placements, k.sensors_all)
         if self.tile is None:
-            self._spawn_world_refresh()
+            self._spawn(self._refresh_truth)
         log.info("map service up: %d sensors configured, raster %s%s", len(self.core.sensors),
                  self.core.grid.shape, "" if self.tile is None else
                  f", tile {self.tile.id} {self.tile.region.as_list()} "
@@ -131,13 +180,7 @@ class MapService:
         return self.core.status(robots=self.robot_ids())
 
     async def stop(self) -> None:
-        for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
+        await self._stop_tasks()
         for inbox in (self._readings, self._control):
             if inbox is not None:
                 inbox.close()
@@ -197,13 +240,6 @@ class MapService:
             self._loop.call_soon(self._apply_backlog)
         self._changed(dirty)
 
-    def _changed(self, dirty: DirtyRegion) -> None:
-        if dirty.is_empty:
-            return
-        self._pending_update = self._pending_update.union(dirty)
-        for fn in self.map_listeners:
-            fn(dirty)
-
     def _on_control(self, items: list) -> None:
         for kind, arg in items:
             if kind == "announce":
@@ -213,11 +249,11 @@ class MapService:
                     log.warning("ignored a malformed sensor announcement: %s", err)
             elif kind == "alive":
                 self.core.on_node_alive(arg)
-                self._spawn_query(self.keys.sensors(arg))
+                self._spawn(self._ask_placements, self.keys.sensors(arg))
             elif kind == "dead":
                 self._changed(self.core.on_node_dead(arg))
             elif kind == "world":
-                self._spawn_world_refresh()
+                self._spawn(self._refresh_truth)
             elif kind == "truth":
                 self.core.truth = arg
             elif kind == "discs":
@@ -228,38 +264,22 @@ class MapService:
                     continue
                 self.core.set_robot_discs(np.asarray(msg.discs, dtype=np.float64).reshape(-1, 3))
 
-    def _spawn_query(self, selector: str) -> None:
-        async def run():
-            replies = await self._loop.run_in_executor(None, self.bus.get, selector, 2.0)
-            for _key, payload in replies:
-                self._control.push(("announce", payload))
-        asyncio.ensure_future(run())
+    def _ask_placements(self, selector: str) -> None:
+        """Executor: a CCD that starts after the nodes (or a node that just appeared) is asked."""
+        for _key, payload in self.bus.get(selector, 2.0):
+            self._control.push(("announce", payload))
 
-    def _spawn_world_refresh(self) -> None:
-        """Simulation only: rasterise the nodes' world as ground truth for the map file."""
-        grid = self.core.grid
-
-        async def run():
-            truth = await self._loop.run_in_executor(None, fetch_truth, self.bus, self.keys, grid)
-            if truth is not None:
-                self._control.push(("truth", truth))
-        asyncio.ensure_future(run())
+    def _refresh_truth(self) -> None:
+        """Executor, simulation only: rasterise the nodes' world as ground truth for the map file."""
+        truth = fetch_truth(self.bus, self.keys, self.core.grid)
+        if truth is not None:
+            self._control.push(("truth", truth))
 
     async def _expire_loop(self) -> None:
         period = self.cfg.ccd.expire_interval_s
         while True:
             await asyncio.sleep(period)
             self._changed(self.core.expire(time.time()))
-
-    async def _publish_loop(self) -> None:
-        period = self.cfg.ccd.update_publish_interval_s
-        while True:
-            await asyncio.sleep(period)
-            region, self._pending_update = self._pending_update, DirtyRegion.none()
-            if region.is_empty:
-                continue
-            msg = map_update(self.core.version, region, self.core.grid, self.core.map.sets(region).S)
-            self._update_pub.put(msg.to_bytes())
 
     async def _publish_tile_loop(self) -> None:
         """Tile worker: the sums of what changed (global coordinates) and the worker's status,
@@ -275,8 +295,7 @@ class MapService:
 
     def _sums_bytes(self, local: DirtyRegion) -> bytes:
         m, o = self.core.map, self.tile.region
-        block = m._t.reshape(m.shape + (2,))[local.slices]
-        return encode_tile_sums(m.version, m.scale, local.shifted(o.row0, o.col0).as_list(), block)
+        return encode_tile_sums(m.version, m.scale, local.shifted(o.row0, o.col0).as_list(), m.sums(local))
 
     def _all_sums(self) -> bytes:
         return self._sums_bytes(DirtyRegion.full(self.core.map.shape))
@@ -285,12 +304,6 @@ class MapService:
     def _status_bytes(self) -> bytes:
         pending = max(0, self._queued_readings - self._taken_readings)
         return self.core.status(pending=pending, robots=self.robot_ids()).to_bytes()
-
-    def _in_loop(self, fn: Callable[[], bytes]) -> bytes:
-        async def call():
-            return fn()
-        fut = asyncio.run_coroutine_threadsafe(call(), self._loop)
-        return fut.result(timeout=QUERY_REPLY_TIMEOUT_S)
 
 
 # ---- shared with the tiled CCD's coordinator (``tiled_service``) ---------------------------------

@@ -34,7 +34,7 @@ from .config import ScenarioConfig
 from .errors import ConfigError, WsnError
 from .geometry import Grid, scenario_sensors
 from .map_core import map_arrays, npz_bytes
-from .map_service import QUERY_REPLY_TIMEOUT_S, announce_tiling, fetch_truth, map_update, tiling_message
+from .map_service import MapFeed, announce_tiling, fetch_truth, tiling_message
 from .protocol import (
     CcdStatus,
     Keys,
@@ -55,11 +55,12 @@ UNROUTED = "not_routed_to_a_tile"
 _COUNTERS = ("received", "applied", "filtered", "rejected", "dropped", "lost", "pending")
 
 
-class TiledMapService:
+class TiledMapService(MapFeed):
     """Offers the navigation service what ``MapService`` offers: ``grid``, ``version``,
     ``sets(region)``, ``set_robot_discs``, ``map_listeners``, ``robot_ids``, ``status()``."""
 
     def __init__(self, cfg: ScenarioConfig, bus: Bus, layout: TileLayout) -> None:
+        super().__init__()
         self.cfg = cfg
         self.bus = bus
         self.layout = layout
@@ -69,20 +70,14 @@ class TiledMapService:
         self.sensors = scenario_sensors(cfg)
         self.registry = SensorRegistry(self.sensors, cfg.ccd.placement_tolerance_m)
         self.truth = np.zeros(self.grid.shape, dtype=np.uint8)
-        self.map_listeners: list[Callable[[DirtyRegion], None]] = []
         self.robot_ids: Callable[[], list[str]] = lambda: []
         self.worker_status: dict[str, CcdStatus] = {}
         self.workers_alive: set[str] = set()
-        self.malformed_sums = 0
         self.started = time.time()
         self._tile_version = {t.id: -1 for t in layout.tiles}
         self._unrouted = 0
         self._unrouted_lock = threading.Lock()
-        self._pending_update = DirtyRegion.none()
-        self._loop: asyncio.AbstractEventLoop | None = None
         self._inbox: AsyncInbox | None = None
-        self._tasks: list[asyncio.Task] = []
-        self._update_pub = None
         self._discs_pub = None
 
     # ---- start-up -----------------------------------------------------------------------------
@@ -111,13 +106,7 @@ class TiledMapService:
                  ", ".join(f"{t.id}={t.region.as_list()}" for t in self.layout.tiles), self.grid.shape)
 
     async def stop(self) -> None:
-        for t in self._tasks:
-            t.cancel()
-        for t in self._tasks:
-            try:
-                await t
-            except (asyncio.CancelledError, Exception):
-                pass
+        await self._stop_tasks()
         if self._inbox is not None:
             self._inbox.close()
 
@@ -168,7 +157,6 @@ class TiledMapService:
                 elif kind == "truth":
                     self.truth = arg
             except (WsnError, ValueError) as err:
-                self.malformed_sums += kind == "sums"
                 log.warning("ignored a %s message on %s: %s", kind, key, err)
 
     def _on_sums(self, tile_id: str, payload: bytes) -> None:
@@ -201,19 +189,7 @@ class TiledMapService:
                         tile_id, tile.region.as_list())
             self._changed(self.map.clear(tile.region))
 
-    def _changed(self, dirty: DirtyRegion) -> None:
-        if dirty.is_empty:
-            return
-        self._pending_update = self._pending_update.union(dirty)
-        for fn in self.map_listeners:
-            fn(dirty)
-
     # ---- background queries -------------------------------------------------------------------
-    def _spawn(self, fn, *args) -> None:
-        async def run():
-            await self._loop.run_in_executor(None, fn, *args)
-        asyncio.ensure_future(run())
-
     def _ask_placements(self, selector: str) -> None:
         for key, payload in self.bus.get(selector, 2.0):
             self._inbox.push(("announce", key, payload))
@@ -226,14 +202,6 @@ class TiledMapService:
         truth = fetch_truth(self.bus, self.keys, self.grid)
         if truth is not None:
             self._inbox.push(("truth", "", truth))
-
-    async def _publish_loop(self) -> None:
-        period = self.cfg.ccd.update_publish_interval_s
-        while True:
-            await asyncio.sleep(period)
-            region, self._pending_update = self._pending_update, DirtyRegion.none()
-            if not region.is_empty:
-                self._update_pub.put(map_update(self.version, region, self.grid, self.map.sets(region).S).to_bytes())
 
     # ---- views ----------------------------------------------------------------------------------
     def status(self) -> CcdStatus:
@@ -274,11 +242,6 @@ class TiledMapService:
         arrays = map_arrays(self.cfg, self.grid, self.map, None, self.truth)
         arrays["map_version"] = np.asarray(self.version, dtype=np.int64)
         return npz_bytes(arrays)
-
-    def _in_loop(self, fn: Callable[[], bytes]) -> bytes:
-        async def call():
-            return fn()
-        return asyncio.run_coroutine_threadsafe(call(), self._loop).result(timeout=QUERY_REPLY_TIMEOUT_S)
 
 
 __all__ = ["TiledMapService", "UNROUTED"]

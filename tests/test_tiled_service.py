@@ -136,7 +136,7 @@ async def test_two_tiles_stitch_into_exactly_the_single_process_map(tiled):
                 one.apply(sensors.index_of(np.array([rec["sensor_id"]], dtype=np.int64)),
                           [float(rec["range_m"])], [float(rec["stamp"])])
     assert len(seen) == node.counters.readings_sent
-    want = one._t.reshape(h.grid.shape + (2,))
+    want = one.sums()
     await wait_for(lambda: np.array_equal(h.ccd.map.sums(), want), timeout_s=5.0,
                    what="stitched sums equal the single map's")
     with np.load(io.BytesIO(await _query(node_bus, h.keys.ccd_map))) as z:

@@ -103,32 +103,28 @@ def test_stitched_tiles_equal_one_map_bit_for_bit(union, lam, spec):
     assert all(m.scale == one.scale for m in tiles)
     rng = np.random.default_rng(3)
     stitched = StitchedMap(GRID.shape, agg)
+
+    def send(k, dirty):  # only what changed crosses to the coordinator, in global coordinates
+        if not dirty.is_empty:
+            o = lay.tiles[k].region
+            stitched.write(dirty.shifted(o.row0, o.col0), tiles[k].sums(dirty), tiles[k].scale)
+
     for step in range(6):
         idx, r, t = _stream(rng, 700, t0=step * 0.4)
         one.apply(idx, r, t)
         for k, m in enumerate(tiles):
             mine = route.member[idx, k]
-            dirty = m.apply(idx[mine], r[mine], t[mine])
-            if not dirty.is_empty:  # only what changed crosses to the coordinator
-                o = lay.tiles[k].region
-                g = dirty.shifted(o.row0, o.col0)
-                stitched.write(g, m._t.reshape(m.shape + (2,))[dirty.slices], m.scale)
+            send(k, m.apply(idx[mine], r[mine], t[mine]))
         if step == 3:
             gone = np.arange(0, len(SENSORS), 7)
             one.forget(gone)
             for k, m in enumerate(tiles):
-                o = lay.tiles[k].region
-                d = m.forget(gone[route.member[gone, k]])
-                if not d.is_empty:
-                    stitched.write(d.shifted(o.row0, o.col0), m._t.reshape(m.shape + (2,))[d.slices], m.scale)
+                send(k, m.forget(gone[route.member[gone, k]]))
         now = step * 0.4 + 1.5
         one.expire(now)
         for k, m in enumerate(tiles):
-            o = lay.tiles[k].region
-            d = m.expire(now)
-            if not d.is_empty:
-                stitched.write(d.shifted(o.row0, o.col0), m._t.reshape(m.shape + (2,))[d.slices], m.scale)
-    np.testing.assert_array_equal(stitched.sums(), one._t.reshape(GRID.shape + (2,)))
+            send(k, m.expire(now))
+    np.testing.assert_array_equal(stitched.sums(), one.sums())
     a, b = stitched.sets(), one.sets()
     for name in "EOAISU":
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
