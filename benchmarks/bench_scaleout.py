@@ -63,24 +63,17 @@ def _simulate(cfg, rounds: int):
 
 
 def _payloads(node, physics, rounds: int, t0: float) -> tuple[list[tuple[object, bytes]], dict[str, int]]:
-    """Every batch of the run, in publishing order, per the node's routing; and readings per
-    route (tile id, or 'untiled')."""
-    from ccd_server.protocol import encode_readings
-
-    routes = ([("untiled", None, node._publisher)] if node._routes is None else node._routes)
+    """Every batch of the run, in publishing order, routed and batched by the node itself
+    (``SensorNode.batches``, as in its ``tick``); and readings per route (tile id, or 'untiled')."""
     period = 1.0 / node.cfg.nodes.rate_hz
-    out, per_route = [], {tid: 0 for tid, _m, _p in routes}
+    out, per_route = [], {}
     for k in range(rounds):
         sent, ranges = physics[k % len(physics)]
-        ids = node.sensors.ids[sent]
         seq = np.full(sent.size, k, dtype=np.int64)
         stamps = np.full(sent.size, t0 + k * period)
-        for tid, member, pub in routes:
-            sel = slice(None) if member is None else member[sent]
-            i, s, t, r = ids[sel], seq[sel], stamps[sel], ranges[sel]
-            for a in range(0, i.size, BATCH):
-                out.append((pub, encode_readings(i[a:a + BATCH], s[a:a + BATCH], t[a:a + BATCH], r[a:a + BATCH])))
-            per_route[tid] += int(i.size)
+        for route, pub, payload, n in node.batches(node.sensors.ids[sent], seq, stamps, ranges, sent):
+            out.append((pub, payload))
+            per_route[route] = per_route.get(route, 0) + n
     return out, per_route
 
 
@@ -137,7 +130,7 @@ def one_run(mode: str | None, rounds: int, physics, workdir: Path, tag: str) -> 
                 return len(st) == max(n_workers, 1)
             if not wait_until(up, timeout_s=60, interval_s=0.2):
                 raise RuntimeError(f"the CCD ({mode or 'single'}) did not come up; see {workdir / (tag + '_ccd.log')}")
-            node = SensorNode(cfg, "node0", np.arange(n_sensors), bus, epoch=time.time())
+            node = SensorNode(cfg, "node0", np.arange(n_sensors), bus, epoch=time.time(), batch_size=BATCH)
             node.start()
 
             def routed():
@@ -165,7 +158,7 @@ def one_run(mode: str | None, rounds: int, physics, workdir: Path, tag: str) -> 
             while time.time() < deadline:
                 st = _statuses(bus, tiled)
                 now = time.time()
-                if len(st) == len(per_route) and all(
+                if len(st) == max(n_workers, 1) and set(per_route) <= set(st) and all(
                         st[r]["readings_received"] >= per_route[r] and st[r]["readings_pending"] == 0
                         for r in per_route):
                     done_at = now

@@ -30,9 +30,9 @@ from ccd_server.protocol import (
     Pose,
     SensorAnnouncement,
     SensorInfo,
+    Tiling,
     WorldCommand,
     WorldEvent,
-    Tiling,
     WorldState,
     encode_readings,
 )
@@ -103,7 +103,7 @@ class SensorNode:
         # (tile id, which hosted sensors reach it (bool per sensor), publisher)
         self._routes: list[tuple[str, np.ndarray, object]] | None = None
         self._footprints = None
-        self._tiling_key = None
+        self._tiling: dict | None = None  # the last routing applied (its stamp aside)
 
     # ---- wiring -----------------------------------------------------------------------------
     def announcement(self) -> SensorAnnouncement:
@@ -140,10 +140,10 @@ class SensorNode:
 
     def _set_tiling(self, msg: Tiling) -> None:
         """Route readings as the CCD asks: every sensor to each tile its cone reaches."""
-        layout_key = (msg.spec, tuple(msg.raster_shape), tuple((t.id, tuple(t.region)) for t in msg.tiles))
-        if layout_key == self._tiling_key:
+        wanted = msg.model_dump(exclude={"stamp"})
+        if wanted == self._tiling:
             return  # the CCD repeats its announcement
-        self._tiling_key = layout_key
+        self._tiling = wanted
         if list(msg.raster_shape) != list(self.grid.shape):
             log.error("%s: the CCD's raster is %s but this node's scenario has %s: readings keep "
                       "their untiled key (is the CCD running another scenario?)", self.node_id,
@@ -225,17 +225,26 @@ class SensorNode:
         self.seq[sent] += 1
         ranges = readings.ranges[sent]
         stamps = np.full(sent.size, now)
-        routes = [(None, None, self._publisher)] if self._routes is None else self._routes
-        for _tile, member, pub in routes:
-            sel = slice(None) if member is None else member[sent]
-            t_ids, t_seqs, t_stamps, t_ranges = ids[sel], seqs[sel], stamps[sel], ranges[sel]
-            for start in range(0, t_ids.size, self.batch_size):
-                sl = slice(start, start + self.batch_size)
-                pub.put(encode_readings(t_ids[sl], t_seqs[sl], t_stamps[sl], t_ranges[sl]))
-                self.counters.batches_sent += 1
+        for _route, pub, payload, _n in self.batches(ids, seqs, stamps, ranges, sent):
+            pub.put(payload)
+            self.counters.batches_sent += 1
         self.counters.readings_sent += int(sent.size)
         self.counters.rounds += 1
         return int(sent.size)
+
+    def batches(self, ids, seqs, stamps, ranges, sent):
+        """The encoded batches of one round as the CCD wants them routed: ``(route, publisher,
+        payload, readings)`` with route ``"untiled"`` or a tile id, at most ``batch_size``
+        readings each. ``ids``.. ``ranges`` are the round's readings, ``sent`` their positions
+        among the hosted sensors."""
+        routes = [("untiled", None, self._publisher)] if self._routes is None else self._routes
+        for route, member, pub in routes:
+            sel = slice(None) if member is None else member[sent]
+            r_ids, r_seqs, r_stamps, r_ranges = ids[sel], seqs[sel], stamps[sel], ranges[sel]
+            for start in range(0, r_ids.size, self.batch_size):
+                sl = slice(start, start + self.batch_size)
+                yield (route, pub, encode_readings(r_ids[sl], r_seqs[sl], r_stamps[sl], r_ranges[sl]),
+                       int(r_ids[sl].size))
 
     def run(self, stop: threading.Event, *, rate_hz: float | None = None,
             duration_s: float | None = None, max_rounds: int | None = None) -> NodeCounters:
