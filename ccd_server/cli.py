@@ -66,6 +66,15 @@ def cmd_build_map(args) -> int:
     return 0
 
 
+def _stop_on_signals() -> asyncio.Event:
+    """An event SIGINT and SIGTERM set, so the service loop ends and the sessions close."""
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    return stop
+
+
 async def _serve(cfg, args) -> int:
     from .bus import Bus
     from .map_service import MapService
@@ -73,10 +82,7 @@ async def _serve(cfg, args) -> int:
     listen, connect = network_overrides(cfg, args)
     tiles = args.tiles or cfg.ccd.tiles
     layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+    stop = _stop_on_signals()
     t0 = time.monotonic()
     from .warmup import compile_kernels
 
@@ -159,10 +165,7 @@ async def _serve_tile(cfg, args) -> int:
         raise ConfigError("tile-worker needs --tiles COLSxROWS (or ccd.tiles)")
     tile = TileLayout.of(Grid.from_config(cfg.area), tiles).tile(args.tile)
     listen, connect = network_overrides(cfg, args)
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
+    stop = _stop_on_signals()
     compile_kernels(cfg)
     bus = Bus.open(cfg.network, listen=listen, connect=connect)
     try:

@@ -114,7 +114,7 @@ def _scan_args(grid: Grid, sensors: SensorArray, model: SensorModelConfig,
 @dataclass(frozen=True)
 class ConeFootprints:
     """Where the cones fall, without building the table: what routing and fixed-point scaling
-    need to know about the whole raster (cheap: one counting pass, no per-point storage).
+    need to know about the whole raster (cheap: one counting pass, no cone entries stored).
 
     Attributes
     ----------
