@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m robot_client.demo --config configs/paper_dynamic.toml --out docs/figures
+	$(PY) -m ccd_server.tools.demo --config configs/paper_dynamic.toml --out docs/figures
 
 test: $(STAMP)
 	$(PY) -m pytest -q

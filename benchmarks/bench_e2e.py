@@ -111,8 +111,8 @@ class Observer:
     """This process's Zenoh peer: plans, poses and world events of the run, with receipt times."""
 
     def __init__(self, cfg, endpoint: str) -> None:
-        from ccd_server.bus import Bus
-        from ccd_server.protocol import Keys
+        from wsn_common.io.bus import Bus
+        from wsn_common.protocol import Keys
 
         self.keys = Keys(cfg.network.prefix)
         self.bus = Bus.open(cfg.network, connect=[endpoint])
@@ -160,13 +160,13 @@ class Observer:
         return len(self.bus.get(self.keys.world_state_all, timeout_s=1.0))
 
     def command(self, op: str, obstacle_id: str, shape: dict | None = None) -> None:
-        from ccd_server.protocol import WorldCommand
+        from wsn_common.protocol import WorldCommand
 
         cmd = WorldCommand.model_validate({"op": op, "id": obstacle_id, **({"shape": shape} if shape else {})})
         self.bus.put(self.keys.world_commands, cmd.to_bytes(), command=True)
 
     def goal(self, xy: tuple[float, float]) -> None:
-        from ccd_server.protocol import Goal
+        from wsn_common.protocol import Goal
 
         self.bus.put(self.keys.robot_goal(ROBOT), Goal(x=xy[0], y=xy[1]).to_bytes(), command=True)
 
@@ -176,11 +176,11 @@ class Observer:
 
 def _seeing_nodes(cfg, lo: np.ndarray, hi: np.ndarray) -> list[str]:
     """Node ids hosting at least one sensor whose cone sees the box."""
-    from ccd_server.config import WorldConfig
-    from ccd_server.geometry import Grid, scenario_sensors
-    from sensor_nodes.cone_geometry import first_hit_distance
+    from wsn_common.config import WorldConfig
+    from wsn_common.geometry import Grid, scenario_sensors
+    from wsn_common.cone_geometry import first_hit_distance
     from sensor_nodes.node import node_id_for, node_share
-    from sensor_nodes.world import World
+    from wsn_common.world import World
 
     grid = Grid.from_config(cfg.area)
     sensors = scenario_sensors(cfg)
@@ -200,11 +200,11 @@ def evidence_rounds(cfg, boxes: list[tuple[list, list]], max_rounds: int) -> lis
     """
     import copy
 
-    from ccd_server.config import WorldConfig
-    from ccd_server.fuzzy_map import FuzzyMap
-    from ccd_server.geometry import Grid, scenario_sensors
+    from wsn_common.config import WorldConfig
+    from ccd_server.mapping.fuzzy_map import FuzzyMap
+    from wsn_common.geometry import Grid, scenario_sensors
     from sensor_nodes.sonar import SonarSimulator
-    from sensor_nodes.world import World
+    from wsn_common.world import World
 
     grid = Grid.from_config(cfg.area)
     sensors = scenario_sensors(cfg)
@@ -236,7 +236,7 @@ def evidence_rounds(cfg, boxes: list[tuple[list, list]], max_rounds: int) -> lis
 
 # ---- the run ---------------------------------------------------------------------------------------------
 def run(quick: bool) -> dict:
-    from ccd_server.config import load_config
+    from wsn_common.config import load_config
 
     cfg = load_config(CONFIG)
     n_events = 5 if quick else 36

@@ -46,7 +46,7 @@ POOL_ROUNDS = 20        # distinct noisy rounds of the sweeps, reused cyclically
 
 
 def _cfg(area_m: float, sensors=None, cell_m: float = SWEEP_CELL_M):
-    from ccd_server.config import AreaConfig, ScenarioConfig, SensorLayoutConfig
+    from wsn_common.config import AreaConfig, ScenarioConfig, SensorLayoutConfig
 
     data = {"area": AreaConfig(width_m=area_m, height_m=area_m, cell_m=cell_m, resolution_m=RES_M)}
     if sensors is not None:
@@ -56,7 +56,7 @@ def _cfg(area_m: float, sensors=None, cell_m: float = SWEEP_CELL_M):
 
 def explicit_layout(n: int, area_m: float, max_range_m: float, rng: np.random.Generator):
     """n ``SensorPlacement`` on a jittered lattice inside the area, random headings."""
-    from ccd_server.config import SensorPlacement
+    from wsn_common.config import SensorPlacement
 
     k = int(math.ceil(math.sqrt(n)))
     margin = max_range_m
@@ -80,9 +80,9 @@ def synthetic_rounds(n: int, rounds: int, model, rng: np.random.Generator) -> np
 
 def world_rounds(cfg, sensors, grid, rounds: int, rng: np.random.Generator) -> np.ndarray:
     """(rounds, n) ranges from the sonar simulator on a world of random boxes."""
-    from ccd_server.config import WorldConfig
+    from wsn_common.config import WorldConfig
     from sensor_nodes.sonar import SonarSimulator
-    from sensor_nodes.world import World
+    from wsn_common.world import World
 
     obs = []
     for k in range(N_BOXES):
@@ -134,9 +134,9 @@ def slope(xs, ys) -> float:
 
 
 def headline(quick: bool) -> dict:
-    from ccd_server.cones import ConeTable
-    from ccd_server.fuzzy_map import FuzzyMap, ReferenceFuzzyMap
-    from ccd_server.geometry import Grid, scenario_sensors
+    from ccd_server.mapping.cones import ConeTable
+    from ccd_server.mapping.fuzzy_map import FuzzyMap, ReferenceFuzzyMap
+    from wsn_common.geometry import Grid, scenario_sensors
 
     rng = np.random.default_rng(SEED)
     cfg = _cfg(AREA_M, cell_m=CELL_M)
@@ -199,8 +199,8 @@ def sweep_point(area_m: float, n_sensors: int, rounds: int, budget_s: float,
     ``active``: only that many sensors (every k-th, spread over the area) report each round;
     the map, cone table and windows still hold all ``n_sensors``.
     """
-    from ccd_server.fuzzy_map import FuzzyMap
-    from ccd_server.geometry import Grid, scenario_sensors
+    from ccd_server.mapping.fuzzy_map import FuzzyMap
+    from wsn_common.geometry import Grid, scenario_sensors
 
     base = _cfg(area_m)
     layout = explicit_layout(n_sensors, area_m, base.sensor_model.max_range_m, rng)

@@ -54,7 +54,7 @@ _KERNELS = ("_dsl_touch", "_dsl_compute", "_extract", "_make_plan")
 
 
 def _scenario():
-    from ccd_server.config import AreaConfig, ScenarioConfig
+    from wsn_common.config import AreaConfig, ScenarioConfig
 
     return ScenarioConfig(area=AreaConfig(width_m=AREA_M, height_m=AREA_M, cell_m=CELL_M, resolution_m=RES_M))
 
@@ -150,16 +150,16 @@ def run(quick: bool) -> dict:
     import pyastar2d
     from scipy.sparse.csgraph import dijkstra
 
-    import ccd_server.planner as planner_module
-    from ccd_server.config import WorldConfig
-    from ccd_server.costmap import CostField
-    from ccd_server.fuzzy_map import FuzzyMap
-    from ccd_server.geometry import Grid, scenario_sensors
-    from ccd_server.navigation import path_cost
-    from ccd_server.planner import IncrementalPlanner, Plan, astar
-    from sensor_nodes.cone_geometry import first_hit_distance
+    import wsn_common.gridsearch as planner_module
+    from wsn_common.config import WorldConfig
+    from ccd_server.planning.costmap import CostField
+    from ccd_server.mapping.fuzzy_map import FuzzyMap
+    from wsn_common.geometry import Grid, scenario_sensors
+    from ccd_server.planning.navigation import path_cost
+    from wsn_common.gridsearch import IncrementalPlanner, Plan, astar
+    from wsn_common.cone_geometry import first_hit_distance
     from sensor_nodes.sonar import SonarSimulator
-    from sensor_nodes.world import World
+    from wsn_common.world import World
 
     n_events = 8 if quick else 40
     if _scenario().aggregation.window_readings != WINDOW:

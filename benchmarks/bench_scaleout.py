@@ -45,9 +45,9 @@ MAX_PENDING = 10_000_000
 
 def _simulate(cfg, rounds: int):
     """(ids, ranges) of ``rounds`` simulated rounds of every sensor (sent readings only)."""
-    from ccd_server.geometry import Grid, scenario_sensors
+    from wsn_common.geometry import Grid, scenario_sensors
     from sensor_nodes.sonar import SonarSimulator
-    from sensor_nodes.world import World
+    from wsn_common.world import World
 
     grid = Grid.from_config(cfg.area)
     sensors = scenario_sensors(cfg)
@@ -104,9 +104,9 @@ def _cpu_s(pids: list[int]) -> float:
 
 
 def one_run(mode: str | None, rounds: int, physics, workdir: Path, tag: str) -> dict:
-    from ccd_server.bus import Bus
-    from ccd_server.config import load_config
-    from ccd_server.geometry import scenario_sensors
+    from wsn_common.io.bus import Bus
+    from wsn_common.config import load_config
+    from wsn_common.geometry import scenario_sensors
     from sensor_nodes.node import SensorNode
 
     cfg = load_config(CONFIG)
@@ -191,7 +191,7 @@ def one_run(mode: str | None, rounds: int, physics, workdir: Path, tag: str) -> 
 
 
 def run(quick: bool) -> dict:
-    from ccd_server.config import load_config
+    from wsn_common.config import load_config
 
     cfg = load_config(CONFIG)
     repeats = 1 if quick else 5

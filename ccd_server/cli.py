@@ -28,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli_common import add_common_options, load_scenario, network_overrides, run_cli
-from .errors import ConfigError
-from .geometry import Grid
-from .tiling import TileLayout
+from wsn_common.io.cli import add_common_options, load_scenario, network_overrides, run_cli
+from wsn_common.errors import ConfigError
+from wsn_common.geometry import Grid
+from wsn_common.tiling import TileLayout
 
 log = logging.getLogger("ccd_server")
 
@@ -39,7 +39,7 @@ WATCH_S = 0.5  # how often the tiled CCD checks its workers (and a worker its pa
 
 
 def cmd_build_map(args) -> int:
-    from .offline import build_map
+    from ccd_server.tools.offline import build_map
 
     cfg = load_scenario(args)
     if args.rounds < 1:
@@ -58,7 +58,7 @@ def cmd_build_map(args) -> int:
     summary = {"out": str(out), **{k: round(v, 4) for k, v in timings.items()},
                "readings_per_s": round(timings["readings"] / max(timings["map_update_s"], 1e-9))}
     if args.png:
-        from .figures import plot_static_map
+        from ccd_server.tools.figures import plot_static_map
 
         plot_static_map(arrays, Path(args.png), title=cfg.name)
         summary["png"] = args.png
@@ -76,15 +76,15 @@ def _stop_on_signals() -> asyncio.Event:
 
 
 async def _serve(cfg, args) -> int:
-    from .bus import Bus
-    from .map_service import MapService
+    from wsn_common.io.bus import Bus
+    from ccd_server.service.map_service import MapService
 
     listen, connect = network_overrides(cfg, args)
     tiles = args.tiles or cfg.ccd.tiles
     layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
     stop = _stop_on_signals()
     t0 = time.monotonic()
-    from .warmup import compile_kernels
+    from ccd_server.tools.warmup import compile_kernels
 
     compile_kernels(cfg)  # before going live: a compile mid-service would stall the loop
     log.info("kernels ready in %.1f s", time.monotonic() - t0)
@@ -96,8 +96,8 @@ async def _serve(cfg, args) -> int:
         if layout is None:
             maps = MapService(cfg, bus, with_baselines=not args.no_baselines)
         else:
-            from .tiled_service import TiledMapService
-            from .tile_workers import WorkerPool
+            from ccd_server.service.coordinator import TiledMapService
+            from ccd_server.service.worker_pool import WorkerPool
 
             maps = TiledMapService(cfg, bus, layout)
             pool = WorkerPool(cfg, layout, listen + connect, log_level=args.log_level)
@@ -106,7 +106,7 @@ async def _serve(cfg, args) -> int:
             pool.start()
         nav = None
         if not args.no_nav:
-            from .nav_service import NavService
+            from ccd_server.service.nav_service import NavService
 
             nav = NavService(cfg, bus, maps)
             await nav.start()
@@ -156,9 +156,9 @@ def concrete_endpoint(ep: str) -> str:
 
 
 async def _serve_tile(cfg, args) -> int:
-    from .bus import Bus
-    from .map_service import MapService
-    from .warmup import compile_kernels
+    from wsn_common.io.bus import Bus
+    from ccd_server.service.map_service import MapService
+    from ccd_server.tools.warmup import compile_kernels
 
     tiles = args.tiles or cfg.ccd.tiles
     if not tiles:

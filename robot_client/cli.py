@@ -18,16 +18,16 @@ import threading
 import time
 from pathlib import Path
 
-from ccd_server.cli_common import (
+from wsn_common.io.cli import (
     add_common_options,
     install_stop_signals,
     load_scenario,
     network_overrides,
     run_cli,
 )
-from ccd_server.errors import ConfigError
-from ccd_server.geometry import Grid
-from ccd_server.protocol import Goal, ROBOT_ID_PATTERN
+from wsn_common.errors import ConfigError
+from wsn_common.geometry import Grid
+from wsn_common.protocol import Goal, ROBOT_ID_PATTERN
 
 log = logging.getLogger("robot_client")
 
@@ -53,9 +53,9 @@ def parse_place(text: str, grid: Grid, what: str) -> tuple[float, float, int | N
 def cmd_run(args) -> int:
     import re
 
-    from ccd_server.bus import Bus
+    from wsn_common.io.bus import Bus
 
-    from .client import RobotClient
+    from robot_client.client import RobotClient
 
     cfg = load_scenario(args)
     if not re.match(ROBOT_ID_PATTERN, args.robot_id):

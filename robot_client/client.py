@@ -18,14 +18,14 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from ccd_server.bus import Bus
-from ccd_server.config import ScenarioConfig
-from ccd_server.errors import MessageError
-from ccd_server.geometry import Grid
-from ccd_server.protocol import Goal, Keys, PathMsg, Pose, WorldCommand
+from wsn_common.io.bus import Bus
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import MessageError
+from wsn_common.geometry import Grid
+from wsn_common.protocol import Goal, Keys, PathMsg, Pose, WorldCommand
 
-from .follower import FollowerStatus, PlanFollower
-from .kinematics import RobotState, step
+from robot_client.follower import FollowerStatus, PlanFollower
+from robot_client.kinematics import RobotState, step
 
 log = logging.getLogger("robot_client")
 
@@ -77,9 +77,9 @@ class RobotClient:
         k = self.keys
         self._pose_pub = self.bus.publisher(k.robot_pose(self.robot_id), command=True, json_payload=True)
         if self.local_only:
-            from sensor_nodes.world import World
+            from wsn_common.world import World
 
-            from .local_nav import LocalNavigator
+            from robot_client.local_nav import LocalNavigator
 
             self._world = World(self.cfg.world, self.grid)
             self._local = LocalNavigator(self.cfg, self.grid, self._goal_xy())

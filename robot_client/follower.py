@@ -43,10 +43,10 @@ from typing import Sequence
 
 import numpy as np
 
-from ccd_server.config import RobotConfig
-from ccd_server.errors import MessageError
+from wsn_common.config import RobotConfig
+from wsn_common.errors import MessageError
 
-from .kinematics import Odometer, RobotState, stopping_speed
+from robot_client.kinematics import Odometer, RobotState, stopping_speed
 
 #: ``reason`` of the CCD's plan message when it found no path.
 NO_PATH_REASON = "no_path"

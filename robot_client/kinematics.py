@@ -32,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ccd_server.config import RobotConfig
+from wsn_common.config import RobotConfig
 
 #: Below this speed (m/s) the heading is left unchanged: the direction of a ~zero velocity is noise.
 HEADING_MIN_SPEED_MPS = 1e-9

@@ -12,10 +12,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ccd_server.config import ScenarioConfig
-from ccd_server.costmap import dilate_disc
-from ccd_server.geometry import Grid
-from ccd_server.planner import IncrementalPlanner, NoPath, Plan, rc_to_xy, xy_to_rc
+from wsn_common.config import ScenarioConfig
+from wsn_common.discs import dilate_disc
+from wsn_common.geometry import Grid
+from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, rc_to_xy, xy_to_rc
 
 
 class LocalNavigator:

@@ -25,17 +25,17 @@ import sys
 import threading
 import time
 
-from ccd_server.cli_common import (
+from wsn_common.io.cli import (
     add_common_options,
     install_stop_signals,
     load_scenario,
     network_overrides,
     run_cli,
 )
-from ccd_server.config import ScenarioConfig, dump_config
-from ccd_server.errors import ConfigError, MessageError
-from ccd_server.geometry import scenario_sensors
-from ccd_server.protocol import NODE_ID_PATTERN, CcdStatus, Keys, WorldCommand, WorldState
+from wsn_common.config import ScenarioConfig, dump_config
+from wsn_common.errors import ConfigError, MessageError
+from wsn_common.geometry import scenario_sensors
+from wsn_common.protocol import NODE_ID_PATTERN, CcdStatus, Keys, WorldCommand, WorldState
 
 log = logging.getLogger("sensor_nodes")
 
@@ -44,9 +44,9 @@ log = logging.getLogger("sensor_nodes")
 
 
 def _run_one(cfg: ScenarioConfig, args) -> int:
-    from ccd_server.bus import Bus
+    from wsn_common.io.bus import Bus
 
-    from .node import SensorNode, node_id_for, node_share
+    from sensor_nodes.node import SensorNode, node_id_for, node_share
 
     n = len(scenario_sensors(cfg))
     share = node_share(n, args.nodes, args.node_index)
@@ -201,7 +201,7 @@ def _wait_for_nodes(bus, keys: Keys, deadline: float) -> list[WorldState]:
 
 
 def cmd_world(args) -> int:
-    from ccd_server.bus import Bus
+    from wsn_common.io.bus import Bus
 
     cfg = load_scenario(args)
     keys = Keys(cfg.network.prefix)

@@ -20,12 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ccd_server.bus import Bus
-from ccd_server.cones import ConeFootprints
-from ccd_server.config import ScenarioConfig
-from ccd_server.errors import WsnError
-from ccd_server.geometry import Grid, SensorArray, scenario_sensors
-from ccd_server.protocol import (
+from wsn_common.io.bus import Bus
+from ccd_server.mapping.cones import ConeFootprints
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import WsnError
+from wsn_common.geometry import Grid, SensorArray, scenario_sensors
+from wsn_common.protocol import (
     Keys,
     Pose,
     SensorAnnouncement,
@@ -36,10 +36,10 @@ from ccd_server.protocol import (
     WorldState,
     encode_readings,
 )
-from ccd_server.tiling import TileLayout, TileRouting
+from wsn_common.tiling import TileLayout, TileRouting
 
-from .sonar import SonarSimulator
-from .world import World
+from sensor_nodes.sonar import SonarSimulator
+from wsn_common.world import World
 
 log = logging.getLogger("sensor_nodes.node")
 

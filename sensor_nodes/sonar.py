@@ -3,7 +3,7 @@
 Theory of operation
 -------------------
 The true range of every sensor is the exact first hit inside its cone
-(:func:`sensor_nodes.cone_geometry.first_hit_distance`). One reading then goes through, in
+(:func:`wsn_common.cone_geometry.first_hit_distance`). One reading then goes through, in
 order (``SensorModelConfig`` fields):
 
 1. **dropout** (``dropout_prob``): the reading is not sent at all (``sent`` False);
@@ -25,10 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ccd_server.config import SensorModelConfig
-from ccd_server.geometry import SensorArray
+from wsn_common.config import SensorModelConfig
+from wsn_common.geometry import SensorArray
 
-from .cone_geometry import WorldGeometry, first_hit_distance
+from wsn_common.cone_geometry import WorldGeometry, first_hit_distance
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from ccd_server.config import NetworkConfig
+from wsn_common.config import NetworkConfig
 
 
 def free_port() -> int:

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from ccd_server.baselines import OCCUPIED, LogOddsGrid, binary_occupancy, binary_occupancy_cells, logit
-from ccd_server.cones import ConeTable
-from ccd_server.config import AreaConfig, BaselineConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
-from ccd_server.geometry import Grid, build_sensor_array
+from ccd_server.mapping.baselines import OCCUPIED, LogOddsGrid, binary_occupancy, binary_occupancy_cells, logit
+from ccd_server.mapping.cones import ConeTable
+from wsn_common.config import AreaConfig, BaselineConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
+from wsn_common.geometry import Grid, build_sensor_array
 
 MODEL = SensorModelConfig(delta_r_m=0.05, max_range_m=0.3)
 GRID = Grid.from_config(AreaConfig(width_m=1.0, height_m=1.0))  # 4 x 4 cells of 10 x 10 points

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import pytest
 
-from ccd_server import cli_common
+from wsn_common.io import cli as cli_common
 
 from ccd_server import cli as ccd_cli
-from ccd_server.bus import Bus
+from wsn_common.io.bus import Bus
 from robot_client import cli as robot_cli
 from sensor_nodes import cli as nodes_cli
 

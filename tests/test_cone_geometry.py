@@ -6,8 +6,8 @@ import time
 import numpy as np
 import pytest
 
-from ccd_server.geometry import SensorArray
-from sensor_nodes.cone_geometry import WorldGeometry, first_hit_circles, first_hit_distance
+from wsn_common.geometry import SensorArray
+from wsn_common.cone_geometry import WorldGeometry, first_hit_circles, first_hit_distance
 
 Q = math.pi / 4  # 45 deg
 RIGHT = math.pi / 2  # a 90 deg aperture

@@ -5,11 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from ccd_server.cones import ANGLE_TOLERANCE_RAD, ConeTable
-from ccd_server.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
-from ccd_server.fuzzy_model import angular_modulation, f_radial
-from ccd_server.geometry import Grid, build_sensor_array
-from ccd_server.regions import DirtyRegion
+from ccd_server.mapping.cones import ANGLE_TOLERANCE_RAD, ConeTable
+from wsn_common.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
+from ccd_server.mapping.fuzzy_model import angular_modulation, f_radial
+from wsn_common.geometry import Grid, build_sensor_array
+from wsn_common.regions import DirtyRegion
 
 GRID = Grid.from_config(AreaConfig(width_m=1.0, height_m=1.0, cell_m=0.25, resolution_m=0.025))
 

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from ccd_server.config import ScenarioConfig, apply_overrides, config_from_dict, config_from_json, dump_config, load_config
-from ccd_server.errors import ConfigError, WsnError
+from wsn_common.config import ScenarioConfig, apply_overrides, config_from_dict, config_from_json, dump_config, load_config
+from wsn_common.errors import ConfigError, WsnError
 
 CONFIGS = sorted((Path(__file__).resolve().parent.parent / "configs").glob("*.toml"))
 

@@ -8,10 +8,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccd_server.config import PlannerConfig
-from ccd_server.costmap import CostField, dilate_disc, disc_half_widths, raster_position
-from ccd_server.geometry import Grid
-from ccd_server.regions import DirtyRegion
+from wsn_common.config import PlannerConfig
+from ccd_server.planning.costmap import CostField, raster_position
+from wsn_common.discs import dilate_disc, disc_half_widths
+from wsn_common.geometry import Grid
+from wsn_common.regions import DirtyRegion
 
 CFG = PlannerConfig(safe_threshold=0.5, risk_weight=2.0, cost_step=0.05)
 

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from ccd_server.geometry import Grid
-from ccd_server.config import load_config
+from wsn_common.geometry import Grid
+from wsn_common.config import load_config
 
 from conftest import free_port, wait_for_sync
 
@@ -184,7 +184,7 @@ def test_tiled_ccd_cli_stitches_across_the_border_and_restarts_a_killed_worker(t
 
 def test_paper_dynamic_demo_global_reroutes_early_local_only_backtracks(tmp_path):
     out = tmp_path / "out"
-    run = subprocess.run([sys.executable, "-m", "robot_client.demo", "--config", "configs/paper_dynamic.toml",
+    run = subprocess.run([sys.executable, "-m", "ccd_server.tools.demo", "--config", "configs/paper_dynamic.toml",
                           "--out", str(out)], cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     data = json.loads((out / "paper_dynamic_comparison.json").read_text())
@@ -203,7 +203,7 @@ def test_paper_dynamic_demo_on_a_ccd_sharded_into_four_tiles(tmp_path):
     """The headline demonstration with the map cut across the pocket's wall (tile borders at
     y = 1.25, 2.5 and 3.75 m): the stitched map reroutes the robot as early as one process."""
     out = tmp_path / "out"
-    run = subprocess.run([sys.executable, "-m", "robot_client.demo", "--config", "configs/paper_dynamic.toml",
+    run = subprocess.run([sys.executable, "-m", "ccd_server.tools.demo", "--config", "configs/paper_dynamic.toml",
                           "--modes", "global", "--tiles", "1x4", "--out", str(out)], cwd=ROOT,
                          capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]

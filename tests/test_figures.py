@@ -1,4 +1,4 @@
-"""ccd_server.figures: the two plots write real PNGs; obstacle outlines follow the raster."""
+"""ccd_server.tools.figures: the two plots write real PNGs; obstacle outlines follow the raster."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from ccd_server.figures import _crop_box, _Frame, _mask_edges, plot_static_map, plot_trajectories, reachable_from
+from ccd_server.tools.figures import _crop_box, _Frame, _mask_edges, plot_static_map, plot_trajectories, reachable_from
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

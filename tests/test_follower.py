@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from ccd_server.config import RobotConfig
-from ccd_server.errors import MessageError
+from wsn_common.config import RobotConfig
+from wsn_common.errors import MessageError
 from robot_client.follower import (FollowerStatus, PlanFollower, corner_speed_caps,
                                    resume_index)
 from robot_client.kinematics import RobotState, braking_distance, step

@@ -5,12 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from ccd_server.cones import ConeTable
-from ccd_server.config import AggregationConfig, AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
-from ccd_server.fuzzy_map import FuzzyMap, ReferenceFuzzyMap
-from ccd_server.fuzzy_model import f_radial
-from ccd_server.geometry import Grid, build_sensor_array
-from ccd_server.regions import DirtyRegion
+from ccd_server.mapping.cones import ConeTable
+from wsn_common.config import AggregationConfig, AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
+from ccd_server.mapping.fuzzy_map import FuzzyMap, ReferenceFuzzyMap
+from ccd_server.mapping.fuzzy_model import f_radial
+from wsn_common.geometry import Grid, build_sensor_array
+from wsn_common.regions import DirtyRegion
 
 MODEL = SensorModelConfig()
 GRID = Grid.from_config(AreaConfig(width_m=1.0, height_m=1.0))  # 4 x 4 cells, 40 x 40 points

@@ -1,12 +1,12 @@
-"""The per-reading memberships and the set algebra (MODEL.md, "One reading" and "Many readings")."""
+"""The per-reading memberships and the set algebra (docs/MODEL.md, "One reading" and "Many readings")."""
 
 import math
 
 import numpy as np
 import pytest
 
-from ccd_server.config import SensorModelConfig
-from ccd_server.fuzzy_model import (
+from wsn_common.config import SensorModelConfig
+from ccd_server.mapping.fuzzy_model import (
     UNKNOWN_INDETERMINATE, UNKNOWN_SAFE, UNKNOWN_UNSAFE, angular_modulation, derive_sets,
     dombi_union, f_empty, f_occupied, f_radial, from_transformed, reading_memberships,
     to_transformed,

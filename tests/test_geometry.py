@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccd_server.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement, config_from_dict
-from ccd_server.errors import ConfigError
-from ccd_server.geometry import Grid, SensorArray, build_sensor_array, scenario_sensors
+from wsn_common.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement, config_from_dict
+from wsn_common.errors import ConfigError
+from wsn_common.geometry import Grid, SensorArray, build_sensor_array, scenario_sensors
 
 PAPER = Grid.from_config(AreaConfig())  # 5 m x 5 m, 20 x 20 cells of 0.25 m, 200 x 200 points
 SMALL = Grid.from_config(AreaConfig(width_m=1.0, height_m=0.5))  # 4 cols x 2 rows of cells, 20 x 40 points

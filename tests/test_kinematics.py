@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ccd_server.config import RobotConfig
+from wsn_common.config import RobotConfig
 from robot_client.kinematics import (Odometer, RobotState, braking_distance, step,
                                      stopping_speed)
 

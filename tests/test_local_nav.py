@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccd_server.config import config_from_dict
-from ccd_server.geometry import Grid
+from wsn_common.config import config_from_dict
+from wsn_common.geometry import Grid
 from robot_client.local_nav import LocalNavigator
 
 # 2 m x 1 m: raster 40 rows x 80 cols of 2.5 cm; sensing range 0.5 m, radius 0.08 + inflation 0.1

@@ -7,10 +7,10 @@ import io
 import numpy as np
 import pytest
 
-from ccd_server.config import config_from_dict
-from ccd_server.map_core import MapCore
-from ccd_server.protocol import READINGS_HEADER_SIZE, SensorAnnouncement, SensorInfo, encode_readings
-from sensor_nodes.cone_geometry import first_hit_circles
+from wsn_common.config import config_from_dict
+from ccd_server.mapping.map_core import MapCore
+from wsn_common.protocol import READINGS_HEADER_SIZE, SensorAnnouncement, SensorInfo, encode_readings
+from wsn_common.cone_geometry import first_hit_circles
 
 # 1 m x 1 m: 4 x 4 cells, 64 corner sensors, 40 x 40 raster points of 2.5 cm
 CFG = config_from_dict({"area": {"width_m": 1.0, "height_m": 1.0}, "aggregation": {"window_s": 30.0}})

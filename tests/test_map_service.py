@@ -10,12 +10,12 @@ import time
 import numpy as np
 import pytest
 
-from ccd_server.bus import Bus
-from ccd_server.config import config_from_dict
-from ccd_server.fuzzy_map import FuzzyMap
-from ccd_server.geometry import Grid, scenario_sensors
-from ccd_server.map_service import MapService
-from ccd_server.protocol import CcdStatus, Keys, encode_readings
+from wsn_common.io.bus import Bus
+from wsn_common.config import config_from_dict
+from ccd_server.mapping.fuzzy_map import FuzzyMap
+from wsn_common.geometry import Grid, scenario_sensors
+from ccd_server.service.map_service import MapService
+from wsn_common.protocol import CcdStatus, Keys, encode_readings
 from sensor_nodes.node import SensorNode, node_share
 
 from conftest import wait_for
@@ -106,7 +106,7 @@ async def test_readings_in_map_out_equals_offline_build(harness):
         n_sent = node.counters.readings_sent
         st = await wait_for(lambda: harness.service.core.counters.applied >= n_sent, what="all readings applied")
         assert st
-        from ccd_server.protocol import decode_readings
+        from wsn_common.protocol import decode_readings
 
         for payload in sent:
             rec = decode_readings(payload)

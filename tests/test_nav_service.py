@@ -10,12 +10,12 @@ import time
 import numpy as np
 import pytest
 
-from ccd_server.bus import Bus
-from ccd_server.config import config_from_dict
-from ccd_server.geometry import Grid, scenario_sensors
-from ccd_server.map_service import MapService
-from ccd_server.nav_service import NavService
-from ccd_server.protocol import Goal, Keys, PathMsg, Pose, WorldCommand
+from wsn_common.io.bus import Bus
+from wsn_common.config import config_from_dict
+from wsn_common.geometry import Grid, scenario_sensors
+from ccd_server.service.map_service import MapService
+from ccd_server.service.nav_service import NavService
+from wsn_common.protocol import Goal, Keys, PathMsg, Pose, WorldCommand
 from robot_client.client import RobotClient
 from sensor_nodes.node import SensorNode, node_share
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccd_server.config import config_from_dict
-from ccd_server.geometry import Grid
-from ccd_server.navigation import NO_PATH_COST, Navigator, path_cost
-from ccd_server.protocol import Goal, Pose
-from ccd_server.regions import DirtyRegion
+from wsn_common.config import config_from_dict
+from wsn_common.geometry import Grid
+from ccd_server.planning.navigation import NO_PATH_COST, Navigator, path_cost
+from wsn_common.protocol import Goal, Pose
+from wsn_common.regions import DirtyRegion
 
 # 1.5 m x 1.0 m: 6 x 4 cells (24), raster 40 rows x 60 cols of 2.5 cm; robot radius 0.08 m
 CFG = config_from_dict({"area": {"width_m": 1.5, "height_m": 1.0}})

@@ -1,6 +1,6 @@
 """The paper's first experiment (configs/paper_static*.toml), built offline as ``build-map`` does.
 
-What is asserted is what the model really gives (MODEL.md; the scenario files explain):
+What is asserted is what the model really gives (docs/MODEL.md; the scenario files explain):
 
 - both configs: the binary occupancy grid (Fig. 8) marks cells 2, 21 and 22 occupied and cell 1
   free, so cell 1 has no free neighbour; no obstacle point is ever classed safe;
@@ -20,11 +20,12 @@ import numpy as np
 import pytest
 
 from ccd_server.cli import main
-from ccd_server.config import load_config
-from ccd_server.costmap import CostField, disc_half_widths
-from ccd_server.geometry import Grid
-from ccd_server.offline import build_map
-from ccd_server.planner import NoPath, Plan, astar
+from wsn_common.config import load_config
+from ccd_server.planning.costmap import CostField
+from wsn_common.discs import disc_half_widths
+from wsn_common.geometry import Grid
+from ccd_server.tools.offline import build_map
+from wsn_common.gridsearch import NoPath, Plan, astar
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 ROUNDS = 20

@@ -10,13 +10,13 @@ import math
 import numpy as np
 import pytest
 
-import ccd_server.planner as planner_module
-from ccd_server.config import PlannerConfig
-from ccd_server.costmap import CostField
-from ccd_server.geometry import Grid
-from ccd_server.planner import (IncrementalPlanner, NoPath, Plan, astar, rc_to_xy, waypoints,
+import wsn_common.gridsearch as planner_module
+from wsn_common.config import PlannerConfig
+from ccd_server.planning.costmap import CostField
+from wsn_common.geometry import Grid
+from wsn_common.gridsearch import (IncrementalPlanner, NoPath, Plan, astar, rc_to_xy, waypoints,
                                 xy_to_rc)
-from ccd_server.regions import DirtyRegion
+from wsn_common.regions import DirtyRegion
 
 
 def grid(text: str) -> np.ndarray:

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from ccd_server.errors import MessageError
-from ccd_server.protocol import (
+from wsn_common.errors import MessageError
+from wsn_common.protocol import (
     JSON_MESSAGES,
     MAX_READINGS_PER_BATCH,
     READING_DTYPE,
@@ -306,7 +306,7 @@ def test_committed_schemas_equal_generated_ones():
     fresh = json_schemas()
     committed = {p.name[: -len(".schema.json")]: json.loads(p.read_text(encoding="utf-8"))
                  for p in SCHEMAS.glob("*.schema.json")}
-    regenerate = "regenerate: python -m ccd_server.protocol --write-schemas docs/schemas"
+    regenerate = "regenerate: python -m wsn_common.protocol --write-schemas docs/schemas"
     assert set(committed) == set(fresh), regenerate
     for name, schema in fresh.items():
         assert committed[name] == json.loads(json.dumps(schema)), f"{name}.schema.json is stale; {regenerate}"
@@ -343,7 +343,7 @@ def test_example_is_small_and_self_contained():
 
 def test_example_follows_a_plan_from_a_fake_ccd(endpoint, net):
     """Play the CCD: check the example's goal and poses against our models, send it a plan."""
-    from ccd_server.bus import Bus
+    from wsn_common.io.bus import Bus
 
     k = Keys("t1")
     start, goal = (1.0, 1.0), (1.3, 1.4)

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccd_server.config import config_from_dict
-from ccd_server.geometry import scenario_sensors
-from ccd_server.protocol import SensorAnnouncement, SensorInfo, decode_readings, encode_readings
-from ccd_server.registry import (
+from wsn_common.config import config_from_dict
+from wsn_common.geometry import scenario_sensors
+from wsn_common.protocol import SensorAnnouncement, SensorInfo, decode_readings, encode_readings
+from ccd_server.mapping.registry import (
     REASON_BAD_STAMP,
     REASON_NODE_DEAD,
     REASON_NOT_HOSTED,

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccd_server.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
-from ccd_server.geometry import Grid, build_sensor_array
-from ccd_server.robot_filter import robot_explained
+from wsn_common.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
+from wsn_common.geometry import Grid, build_sensor_array
+from ccd_server.mapping.robot_filter import robot_explained
 
 GRID = Grid.from_config(AreaConfig(width_m=1.0, height_m=1.0))
 MODEL = SensorModelConfig()  # 90 deg cone, 0.3 m range

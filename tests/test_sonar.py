@@ -6,11 +6,11 @@ import time
 import numpy as np
 import pytest
 
-from ccd_server.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, WorldConfig
-from ccd_server.geometry import Grid, SensorArray, build_sensor_array
-from sensor_nodes.cone_geometry import WorldGeometry
+from wsn_common.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, WorldConfig
+from wsn_common.geometry import Grid, SensorArray, build_sensor_array
+from wsn_common.cone_geometry import WorldGeometry
 from sensor_nodes.sonar import SonarSimulator
-from sensor_nodes.world import World
+from wsn_common.world import World
 
 N = 20_000  # identical sensors: one read() gives N independent samples
 

@@ -9,13 +9,13 @@ import time
 import numpy as np
 import pytest
 
-from ccd_server.bus import Bus
-from ccd_server.cones import ConeFootprints
-from ccd_server.fuzzy_map import FuzzyMap
-from ccd_server.geometry import Grid, scenario_sensors
-from ccd_server.map_service import MapService, untiled_message
-from ccd_server.nav_service import NavService
-from ccd_server.protocol import (
+from wsn_common.io.bus import Bus
+from ccd_server.mapping.cones import ConeFootprints
+from ccd_server.mapping.fuzzy_map import FuzzyMap
+from wsn_common.geometry import Grid, scenario_sensors
+from ccd_server.service.map_service import MapService, untiled_message
+from ccd_server.service.nav_service import NavService
+from wsn_common.protocol import (
     CcdStatus,
     Goal,
     Keys,
@@ -26,8 +26,8 @@ from ccd_server.protocol import (
     decode_readings,
     encode_readings,
 )
-from ccd_server.tiled_service import UNROUTED, TiledMapService
-from ccd_server.tiling import TileLayout
+from ccd_server.service.coordinator import UNROUTED, TiledMapService
+from wsn_common.tiling import TileLayout
 from sensor_nodes.node import SensorNode, node_share
 
 from conftest import wait_for

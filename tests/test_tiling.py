@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from ccd_server.cones import ConeFootprints, ConeTable
-from ccd_server.config import AggregationConfig, AreaConfig, SensorLayoutConfig, SensorModelConfig
-from ccd_server.errors import ConfigError
-from ccd_server.fuzzy_map import FuzzyMap
-from ccd_server.geometry import Grid, build_sensor_array
-from ccd_server.regions import DirtyRegion
-from ccd_server.stitched_map import StitchedMap
-from ccd_server.tiling import TileLayout, TileRouting, parse_tiles
+from ccd_server.mapping.cones import ConeFootprints, ConeTable
+from wsn_common.config import AggregationConfig, AreaConfig, SensorLayoutConfig, SensorModelConfig
+from wsn_common.errors import ConfigError
+from ccd_server.mapping.fuzzy_map import FuzzyMap
+from wsn_common.geometry import Grid, build_sensor_array
+from wsn_common.regions import DirtyRegion
+from ccd_server.mapping.stitched_map import StitchedMap
+from wsn_common.tiling import TileLayout, TileRouting, parse_tiles
 
 MODEL = SensorModelConfig()
 GRID = Grid.from_config(AreaConfig(width_m=1.5, height_m=1.0))  # 6 x 4 cells, 40 x 60 points

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from ccd_server.config import AreaConfig, WorldConfig
-from ccd_server.geometry import Grid, SensorArray
-from sensor_nodes.cone_geometry import first_hit_distance
-from sensor_nodes.world import World, WorldEvent
+from wsn_common.config import AreaConfig, WorldConfig
+from wsn_common.geometry import Grid, SensorArray
+from wsn_common.cone_geometry import first_hit_distance
+from wsn_common.world import World, WorldEvent
 
 GRID = Grid.from_config(AreaConfig())  # the paper's 5 m x 5 m, 0.25 m cells, 0.025 m raster
 

@@ -1,0 +1,246 @@
+"""The CCD's map state machine, sans-IO: bytes and announcements in, map and counters out.
+
+``MapCore`` composes the sensor registry (who hosts what, which readings are valid), the fuzzy
+map, the log-odds baseline and the robot-echo filter. The asyncio/Zenoh service only feeds it
+payloads and publishes what it returns; tests drive it directly with bytes.
+
+Accounting invariant (checked by tests): every reading of every batch that reaches
+``on_batches`` ends in exactly one of ``applied``, ``filtered`` (explained by a robot: not
+applied, the sensor's earlier evidence is held instead), ``rejected`` (with a reason) or
+``dropped`` (a batch the CCD had to shed under overload, counted from its header). Readings missing by sequence gaps were
+never received; they are counted apart as ``lost``.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ccd_server.mapping.baselines import LogOddsGrid, binary_occupancy
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import MessageError
+from ccd_server.mapping.cones import ConeFootprints
+from ccd_server.mapping.fuzzy_map import FuzzyMap
+from wsn_common.geometry import Grid, scenario_sensors
+from wsn_common.protocol import CcdStatus, SensorAnnouncement, decode_readings, peek_reading_count
+from wsn_common.regions import DirtyRegion
+from ccd_server.mapping.registry import AnnounceResult, SensorRegistry
+from ccd_server.mapping.robot_filter import robot_explained
+from wsn_common.tiling import Tile, bbox_meets
+
+log = logging.getLogger("ccd_server.map")
+
+
+@dataclass
+class Counters:
+    received: int = 0
+    applied: int = 0
+    filtered: int = 0
+    rejected: int = 0
+    dropped: int = 0
+    lost: int = 0
+    batches: int = 0
+    batches_malformed: int = 0
+    rejected_reasons: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reasons: dict[str, int]) -> None:
+        for k, v in reasons.items():
+            self.rejected += v
+            self.rejected_reasons[k] = self.rejected_reasons.get(k, 0) + v
+
+
+class MapCore:
+    """The whole map, or with ``tile`` one tile of it (a tiled CCD's worker, ``tiling``): then
+    the map covers only the tile's rectangle (its regions are tile-local), readings of sensors
+    whose cones miss the tile are rejected as ``not_in_tile``, and there is no baseline."""
+
+    def __init__(self, cfg: ScenarioConfig, *, with_baselines: bool = True,
+                 tile: Tile | None = None) -> None:
+        self.cfg = cfg
+        self.grid = Grid.from_config(cfg.area)
+        self.sensors = scenario_sensors(cfg)
+        self.registry = SensorRegistry(self.sensors, cfg.ccd.placement_tolerance_m)
+        self.tile = tile
+        if tile is None:
+            self.map = FuzzyMap(self.grid, self.sensors, cfg.sensor_model, cfg.aggregation)
+            self.in_tile = None
+        else:
+            whole = ConeFootprints.of(self.grid, self.sensors, cfg.sensor_model)
+            self.map = FuzzyMap(self.grid, self.sensors, cfg.sensor_model, cfg.aggregation,
+                                window=tile.region, max_cover=whole.max_cover)
+            self.in_tile = bbox_meets(whole.bbox, tile.region)
+            with_baselines = False
+        self.logodds = (LogOddsGrid(self.grid, self.sensors, cfg.sensor_model, cfg.baselines,
+                                    cones=self.map.cones) if with_baselines else None)
+        self.counters = Counters()
+        self.truth = np.zeros(self.grid.shape, dtype=np.uint8)
+        self.robot_discs = np.zeros((0, 3))
+        self.started = time.time()
+
+    @property
+    def version(self) -> int:
+        return self.map.version
+
+    # ---- nodes ---------------------------------------------------------------------------------
+    def on_announcement(self, ann: SensorAnnouncement) -> AnnounceResult:
+        res = self.registry.announce(ann)
+        for sid, why in res.rejected:
+            log.warning("node %s: placement of sensor %d rejected: %s", ann.node_id, sid, why)
+        if res.accepted:
+            log.info("node %s: %d sensors accepted", ann.node_id, len(res.accepted))
+        return res
+
+    def on_node_alive(self, node_id: str) -> None:
+        self.registry.node_alive(node_id)
+
+    def on_node_dead(self, node_id: str) -> DirtyRegion:
+        """Forget a dead node's sensors: their area returns to indeterminate, never stays safe."""
+        idx = self.registry.node_dead(node_id)
+        log.warning("node %s is gone: forgetting %d sensors", node_id, idx.size)
+        return self.map.forget(idx) if idx.size else DirtyRegion.none()
+
+    # ---- readings --------------------------------------------------------------------------------
+    def drop_batch(self, node_id: str, payload: bytes, *, advance_seq: bool = True) -> None:
+        """Count a batch shed under overload (its readings are dropped, not silently lost).
+
+        With ``advance_seq`` (the batch is older than everything still queued) its sequence
+        numbers advance the registry, so the shed readings are not counted a second time as
+        lost in transit."""
+        self.counters.batches += 1
+        try:
+            records = decode_readings(payload)
+        except MessageError:
+            self.counters.batches_malformed += 1
+            n = peek_reading_count(payload)
+            if n is not None:
+                self.counters.received += n
+                self.counters.reject({"malformed_batch": n})
+            return
+        self.counters.received += int(records.shape[0])
+        self.counters.dropped += int(records.shape[0])
+        if advance_seq:
+            self.registry.skip(node_id, records)
+
+    def on_batches(self, batches: list[tuple[str, bytes]]) -> DirtyRegion:
+        """Decode, validate, filter and apply a burst of ``(node_id, payload)`` batches.
+
+        Validation runs once per node per burst (its batches concatenated in arrival order),
+        so a burst of many one-reading samples costs about what one batch costs."""
+        parts_i, parts_r, parts_t = [], [], []
+        c = self.counters
+        per_node: dict[str, list[np.ndarray]] = {}
+        for node_id, payload in batches:
+            c.batches += 1
+            try:
+                records = decode_readings(payload)
+            except MessageError as err:
+                c.batches_malformed += 1
+                n = peek_reading_count(payload)
+                if n is not None:  # a readable header: its readings are rejected, and counted
+                    c.received += n
+                    c.reject({"malformed_batch": n})
+                log.debug("malformed batch from %s: %s", node_id, err)
+                continue
+            c.received += int(records.shape[0])
+            per_node.setdefault(node_id, []).append(records)
+        for node_id, chunks in per_node.items():
+            records = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
+            v = self.registry.validate(node_id, records)
+            c.reject(v.rejected)
+            c.lost += v.lost
+            index, range_m, stamp = v.index, v.range_m, v.stamp
+            if self.in_tile is not None and index.size:
+                mine = self.in_tile[index]
+                if not mine.all():  # a node routing with another layout: say so, never apply
+                    c.reject({"not_in_tile": int(index.size - mine.sum())})
+                    index, range_m, stamp = index[mine], range_m[mine], stamp[mine]
+            if index.size:
+                parts_i.append(index)
+                parts_r.append(range_m)
+                parts_t.append(stamp)
+        if not parts_i:
+            return DirtyRegion.none()
+        idx = np.concatenate(parts_i)
+        rng = np.concatenate(parts_r)
+        stp = np.concatenate(parts_t)
+        explained = robot_explained(self.sensors, idx, rng, self.robot_discs,
+                                    self.cfg.ccd.robot_echo_margin_m)
+        n_explained = int(explained.sum())
+        c.filtered += n_explained
+        c.applied += idx.size - n_explained
+        if n_explained:  # the robot hides what is behind it: hold what the sensor knew before
+            self.map.hold(idx[explained], stp[explained])
+        keep = ~explained
+        dirty = self.map.apply(idx[keep], rng[keep], stp[keep])
+        if self.logodds is not None:
+            self.logodds.apply(idx[keep], rng[keep])
+        return dirty
+
+    def expire(self, now: float) -> DirtyRegion:
+        return self.map.expire(now)
+
+    def set_robot_discs(self, discs: np.ndarray) -> None:
+        self.robot_discs = np.asarray(discs, dtype=np.float64).reshape(-1, 3)
+
+    # ---- views -----------------------------------------------------------------------------------
+    def status(self, pending: int = 0, robots: list[str] | None = None) -> CcdStatus:
+        c = self.counters
+        return CcdStatus(
+            map_version=self.version,
+            nodes_alive=len(self.registry.alive_nodes),
+            sensors_alive=self.registry.sensors_alive(),
+            sensors_known=len(self.sensors),
+            readings_received=c.received,
+            readings_applied=c.applied,
+            readings_filtered=c.filtered,
+            readings_rejected=c.rejected,
+            readings_dropped=c.dropped,
+            readings_lost=c.lost,
+            readings_pending=pending,
+            batches_malformed=c.batches_malformed,
+            uptime_s=time.time() - self.started,
+            robots=robots or [],
+            rejected_reasons=dict(c.rejected_reasons),
+        )
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The map file's arrays (``build-map``'s ``.npz`` and the ``ccd/map`` reply)."""
+        if self.tile is not None:
+            raise ValueError("a tile worker holds one tile; the coordinator serves the map")
+        return map_arrays(self.cfg, self.grid, self.map, self.logodds, self.truth)
+
+    def to_npz(self) -> bytes:
+        arrays = self.arrays()
+        arrays["map_version"] = np.asarray(self.version, dtype=np.int64)
+        return npz_bytes(arrays)
+
+
+def map_arrays(cfg: ScenarioConfig, grid: Grid, fmap: FuzzyMap, logodds: LogOddsGrid | None,
+               truth: np.ndarray) -> dict[str, np.ndarray]:
+    """Everything a map file holds, all 2-D arrays on the fine raster (row 0 = top)."""
+    sets = fmap.sets()
+    out = {name: np.asarray(getattr(sets, name), dtype=np.float64) for name in "EOAISU"}
+    out["cell_id"] = grid.cell_id_raster()
+    if logodds is not None:
+        out["logodds"] = np.asarray(logodds.logodds, dtype=np.float64)
+        out["occupancy"] = binary_occupancy(grid, logodds.logodds, cfg.baselines.occupied_probability)
+    else:
+        out["logodds"] = np.zeros(grid.shape)
+        out["occupancy"] = np.zeros(grid.shape, dtype=np.uint8)
+    out["truth"] = np.asarray(truth, dtype=np.uint8)
+    out["x_m"] = grid.x_m
+    out["y_m"] = grid.y_m
+    out["resolution_m"] = np.asarray(grid.resolution_m)
+    out["safe_threshold"] = np.asarray(cfg.planner.safe_threshold)
+    out["robot_radius_m"] = np.asarray(cfg.robot.radius_m)
+    return out
+
+
+def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()

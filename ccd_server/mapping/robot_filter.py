@@ -1,0 +1,54 @@
+"""Which readings a known robot's own body explains (pure).
+
+The sensors see robots too. A robot must not be blocked by its own echo, so the CCD marks a
+reading as *robot-explained* when a known robot disc lies in that sensor's cone and the range
+matches the distance to the disc within a margin. A sonar reports only its nearest echo, so a
+robot in a cone blinds the sensor to everything beyond it (a robot in a cell's centre blinds
+all four corner sensors of the cell). Such a reading says nothing new about the static world:
+the CCD does not apply it and holds that sensor's earlier evidence instead (``FuzzyMap.hold``),
+so a robot leaves no dark hole around itself. Robots enter each other's plans as obstacles
+through their poses (see ``costmap``), so other robots remain obstacles.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from wsn_common.cone_geometry import first_hit_circles
+
+from wsn_common.geometry import SensorArray
+
+
+def robot_explained(
+    sensors: SensorArray,
+    index: np.ndarray,
+    ranges: np.ndarray,
+    discs: np.ndarray,
+    margin_m: float,
+) -> np.ndarray:
+    """Boolean mask over the readings whose echo a robot disc explains.
+
+    Parameters
+    ----------
+    sensors : SensorArray
+    index : (k,) int64, positions into ``sensors``.
+    ranges : (k,) float64, metres, NaN = no echo.
+    discs : (m, 3) float64, robots as ``(x, y, radius)`` in metres.
+    margin_m : float, how far the echo may be from the disc's expected range (noise, pose lag).
+    """
+    explained = np.zeros(index.shape[0], dtype=bool)
+    if discs.size == 0 or index.size == 0:
+        return explained
+    echo = ~np.isnan(ranges)
+    sx, sy = sensors.x_m[index], sensors.y_m[index]
+    reach = sensors.max_range_m[index]
+    for cx, cy, r in np.asarray(discs, dtype=np.float64).reshape(-1, 3):
+        near = np.flatnonzero(echo & (np.hypot(sx - cx, sy - cy) <= reach + r + margin_m))
+        if near.size == 0:
+            continue
+        i = index[near]
+        expected = first_hit_circles(sensors.x_m[i], sensors.y_m[i], sensors.heading_rad[i],
+                                     sensors.aperture_rad[i], sensors.max_range_m[i], cx, cy, r)
+        hit = np.isfinite(expected) & (np.abs(ranges[near] - expected) <= margin_m)
+        explained[near[hit]] = True
+    return explained

@@ -1,0 +1,287 @@
+"""Per-robot navigation on the fuzzy map (pure, sans-IO).
+
+Theory of operation. Each robot with a goal owns a ``CostField`` (its footprint, its own disc
+cleared, other robots' discs lethal) and an ``IncrementalPlanner`` (D* Lite to its goal). The
+service feeds ``Navigator`` three kinds of input and asks it what to publish:
+
+- ``map_changed(region, S, U)``: the map's dirty rectangle with fresh S and U inside it; every
+  cost field diffs it and hands only the changed points to its planner.
+- ``set_pose``: moves the robot's start, its cleared disc and the other robots' lethal discs.
+- ``set_goal``: a new planner.
+
+``due(now)`` replans (a cheap D* Lite repair) the robots whose costs changed, at most once per
+``replan_min_interval_s``, and returns a ``PathMsg`` only when the robot should change course:
+what is left of the current plan crosses a lethal point now, or the repaired path is cheaper
+than it by more than ``CHEAPER_FRACTION`` (``map_changed`` when the change touched the current
+path's corridor, ``cheaper_path`` when it happened elsewhere); for a new goal (``new_goal``);
+and as a periodic keep-alive of the same plan (``refresh``). A robot with no way to its goal
+gets an empty ``no_path`` plan. Sensor noise therefore does not make the plan flicker.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from wsn_common.config import ScenarioConfig
+from ccd_server.planning.costmap import CostField, raster_position
+from wsn_common.discs import dilate_disc
+from wsn_common.geometry import Grid
+from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, rc_to_xy, xy_to_rc
+from wsn_common.protocol import Goal, PathMsg, Pose
+from wsn_common.regions import DirtyRegion
+
+NO_PATH_COST = -1.0  # the cost field of a no_path message (JSON has no infinity)
+CHEAPER_FRACTION = 0.02
+BLOCK_HYSTERESIS = 0.1  # S margin below the safe threshold that makes a current plan blocked  # a repaired path must be this much cheaper to replace the current one
+_SQRT2 = np.sqrt(2.0)
+
+
+def path_cost(path_rc: np.ndarray, weight: np.ndarray, lethal: np.ndarray, resolution_m: float) -> float:
+    """Cost of a raster path on given costs (inf if it crosses a lethal point); same edge rule
+    as the planner: length x mean of the two end weights."""
+    p = np.asarray(path_rc, dtype=np.int64).reshape(-1, 2)
+    if p.shape[0] == 0:
+        return 0.0
+    if lethal[p[:, 0], p[:, 1]].any():
+        return float("inf")
+    if p.shape[0] == 1:
+        return 0.0
+    d = np.abs(np.diff(p, axis=0)).sum(axis=1)
+    length = np.where(d == 2, _SQRT2, 1.0) * resolution_m
+    w = weight[p[:, 0], p[:, 1]]
+    return float(np.sum(length * (w[:-1] + w[1:]) / 2.0))
+
+
+@dataclass
+class RobotTrack:
+    robot_id: str
+    radius_m: float
+    pose: Pose | None = None
+    goal_xy: tuple[float, float] | None = None
+    cost: CostField | None = None
+    planner: IncrementalPlanner | None = None
+    plan: Plan | NoPath | None = None
+    plan_path: np.ndarray | None = None  # raster path of the plan last published
+    corridor: np.ndarray | None = None   # bool raster: points near that path
+    plan_id: int = 0
+    dirty: bool = False
+    touched_corridor: bool = False
+    new_goal: bool = False
+    last_plan_t: float = -1e18
+    last_sent_t: float = -1e18
+    last_msg: PathMsg | None = None
+
+
+class Navigator:
+    def __init__(self, cfg: ScenarioConfig, grid: Grid) -> None:
+        self.cfg = cfg
+        self.grid = grid
+        self.S = np.zeros(grid.shape)  # unknown map: nothing is safe
+        self.U = np.ones(grid.shape)
+        self.robots: dict[str, RobotTrack] = {}
+        self.corridor_pts = cfg.planner.corridor_m / grid.resolution_m
+
+    # ---- inputs ---------------------------------------------------------------------------------
+    def track(self, robot_id: str) -> RobotTrack:
+        if robot_id not in self.robots:
+            self.robots[robot_id] = RobotTrack(robot_id, self.cfg.robot.radius_m)
+        return self.robots[robot_id]
+
+    def set_goal(self, robot_id: str, goal: Goal) -> None:
+        """A new goal: fresh cost field and planner. Raises ValueError for a goal off the map."""
+        tr = self.track(robot_id)
+        if goal.cell is not None:
+            if not 1 <= goal.cell <= self.grid.n_cells:
+                raise ValueError(f"goal cell {goal.cell} is not in 1..{self.grid.n_cells}")
+            gx, gy = self.grid.cell_center(goal.cell)
+        else:
+            if not self.grid.contains(goal.x, goal.y):
+                raise ValueError(f"goal ({goal.x}, {goal.y}) is outside the area")
+            gx, gy = goal.x, goal.y
+        if goal.radius_m is not None:
+            tr.radius_m = goal.radius_m
+        tr.goal_xy = (float(gx), float(gy))
+        tr.cost = CostField(self.grid.shape, self.grid.resolution_m, self.cfg.planner, tr.radius_m)
+        tr.cost.update(self.S, self.U, None)
+        self._apply_overlays(tr)
+        tr.planner = IncrementalPlanner(tr.cost.weight, tr.cost.lethal, xy_to_rc(self.grid, gx, gy),
+                                        resolution_m=self.grid.resolution_m)
+        tr.plan = None
+        tr.plan_path = None
+        tr.corridor = None
+        tr.dirty = tr.new_goal = True
+
+    def refuse_goal(self, robot_id: str, why: str, now: float, map_version: int) -> PathMsg:
+        """Answer an impossible goal with an empty ``no_path`` plan (the robot must stop)."""
+        tr = self.track(robot_id)
+        tr.planner = tr.cost = None
+        tr.plan = NoPath("outside")
+        msg = self._message(tr, "no_path", now, map_version)
+        msg.detail = why
+        return msg
+
+    def set_pose(self, robot_id: str, pose: Pose) -> None:
+        tr = self.track(robot_id)
+        tr.pose = pose
+        for other in self.robots.values():
+            if other.cost is not None:
+                self._apply_overlays(other)
+
+    def _apply_overlays(self, tr: RobotTrack) -> None:
+        cost = tr.cost
+        if tr.pose is not None:
+            # the robot's own footprint moves along its path by design: not a reason to replan
+            rc = raster_position(self.grid, tr.pose.x, tr.pose.y)
+            self._feed(tr, cost.set_cleared_disc(rc, tr.radius_m), near_path_matters=False)
+            body = tr.radius_m + self.cfg.planner.own_body_margin_m
+            self._feed(tr, cost.set_own_body(rc, body, self.S), near_path_matters=False)
+        others = [o for o in self.robots.values() if o is not tr and o.pose is not None]
+        centers = [raster_position(self.grid, o.pose.x, o.pose.y) for o in others]
+        self._feed(tr, cost.set_lethal_discs(np.asarray(centers, dtype=float).reshape(-1, 2),
+                                             [o.radius_m for o in others]))
+
+    def _feed(self, tr: RobotTrack, changed: np.ndarray, *, near_path_matters: bool = True) -> None:
+        if changed.size == 0 or tr.planner is None:
+            return
+        tr.planner.update(changed, tr.cost.weight, tr.cost.lethal)
+        tr.dirty = True
+        if near_path_matters and tr.corridor is not None and tr.corridor.reshape(-1)[changed].any():
+            tr.touched_corridor = True
+
+    def map_changed(self, region: DirtyRegion, S_region: np.ndarray, U_region: np.ndarray) -> None:
+        if region.is_empty:
+            return
+        sl = region.slices
+        self.S[sl] = S_region
+        self.U[sl] = U_region
+        for tr in self.robots.values():
+            if tr.cost is not None:
+                self._feed(tr, tr.cost.update(self.S, self.U, region))
+
+    def robot_discs(self) -> np.ndarray:
+        """(m, 3) ``(x, y, radius)`` of every robot with a known pose (for the echo filter)."""
+        rows = [(t.pose.x, t.pose.y, t.radius_m) for t in self.robots.values() if t.pose is not None]
+        return np.asarray(rows, dtype=float).reshape(-1, 3)
+
+    def _really_blocked(self, tr: RobotTrack, path: np.ndarray) -> bool:
+        """Hysteresis for keeping a plan: a lethal point of the current path blocks it only if
+        the robot's footprint shrunk by one raster point there still meets S below
+        ``safe_threshold - BLOCK_HYSTERESIS`` (outside its own body), or another robot."""
+        lethal_pts = path[tr.cost.lethal[path[:, 0], path[:, 1]]]
+        if lethal_pts.size == 0:
+            return False
+        if tr.cost.others_mask[lethal_pts[:, 0], lethal_pts[:, 1]].any():
+            return True
+        offs = _disc_offsets(max(tr.radius_m / self.grid.resolution_m - 1.0, 0.0))
+        pts = (lethal_pts[:, None, :] + offs[None, :, :]).reshape(-1, 2)
+        rows, cols = self.grid.shape
+        inside = (pts[:, 0] >= 0) & (pts[:, 0] < rows) & (pts[:, 1] >= 0) & (pts[:, 1] < cols)
+        if not inside.all():
+            return True
+        s = self.S[pts[:, 0], pts[:, 1]]
+        body = tr.cost.body_mask[pts[:, 0], pts[:, 1]]
+        return bool(np.any((s < self.cfg.planner.safe_threshold - BLOCK_HYSTERESIS) & ~body))
+
+    # ---- outputs --------------------------------------------------------------------------------
+    def _message(self, tr: RobotTrack, reason: str, now: float, map_version: int) -> PathMsg:
+        tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
+        plan = tr.plan
+        if isinstance(plan, Plan):
+            wps = [tuple(map(float, p)) for p in rc_to_xy(self.grid, plan.waypoints_rc)]
+            if tr.pose is not None and wps:
+                wps[0] = (float(tr.pose.x), float(tr.pose.y))
+            if tr.goal_xy is not None and wps:
+                wps[-1] = tr.goal_xy
+            msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=wps,
+                          cost=float(plan.cost), reason=reason, stamp=now)
+        else:
+            detail = plan.reason if isinstance(plan, NoPath) else "no plan"
+            msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
+                          reason="no_path", stamp=now, detail=detail)
+        tr.last_msg = msg
+        tr.last_sent_t = now
+        return msg
+
+    def due(self, now: float, map_version: int) -> list[tuple[str, PathMsg]]:
+        out = []
+        pc = self.cfg.planner
+        refresh_s = self.cfg.robot.stale_plan_s / 3.0
+        for tr in self.robots.values():
+            if (tr.planner is not None and tr.pose is not None and tr.dirty
+                    and now - tr.last_plan_t >= pc.replan_min_interval_s):
+                msg = self._replan(tr, now, map_version)
+                if msg is not None:
+                    out.append((tr.robot_id, msg))
+                    continue
+            if tr.last_msg is not None and now - tr.last_sent_t >= refresh_s:
+                m = tr.last_msg.model_copy(update={"stamp": now, "reason": "refresh"})
+                tr.last_sent_t = now
+                out.append((tr.robot_id, m))
+        return out
+
+    def _replan(self, tr: RobotTrack, now: float, map_version: int) -> PathMsg | None:
+        start = xy_to_rc(self.grid, tr.pose.x, tr.pose.y)
+        new = tr.planner.plan(start)
+        tr.last_plan_t = now
+        tr.dirty = False
+        old_path = tr.plan_path
+        touched, tr.touched_corridor = tr.touched_corridor, False
+        reason = None
+        if tr.new_goal:
+            reason = "new_goal"
+        elif isinstance(new, NoPath):
+            if isinstance(tr.plan, Plan) and not self._really_blocked(tr, _remaining(old_path, start)):
+                reason = None  # a flicker (e.g. at the goal's edge): keep driving the current plan
+            elif not (isinstance(tr.plan, NoPath) and tr.plan.reason == new.reason):
+                reason = "no_path"
+        elif not isinstance(tr.plan, Plan):
+            reason = "map_changed"
+        else:
+            remaining = _remaining(old_path, start)
+            old_cost = path_cost(remaining, tr.cost.weight, tr.cost.lethal, self.grid.resolution_m)
+            if not np.isfinite(old_cost) and not self._really_blocked(tr, remaining):
+                # only a flicker at the edge of the lethal zone (the optimal path hugs it):
+                # price the old path as if those points were free
+                lethal = tr.cost.lethal.copy()
+                lethal[remaining[:, 0], remaining[:, 1]] = False
+                old_cost = path_cost(remaining, tr.cost.weight, lethal, self.grid.resolution_m)
+            # keep the current plan while it is still passable and not clearly worse
+            if not np.isfinite(old_cost):
+                reason = "map_changed"
+            elif new.cost < old_cost * (1.0 - CHEAPER_FRACTION):
+                reason = "map_changed" if touched else "cheaper_path"
+        tr.new_goal = False
+        if reason is None:
+            return None
+        tr.plan = new
+        if isinstance(new, Plan):
+            tr.plan_path = new.path_rc
+            mask = np.zeros(self.grid.shape, dtype=bool)
+            mask[new.path_rc[:, 0], new.path_rc[:, 1]] = True
+            tr.corridor = dilate_disc(mask, self.corridor_pts + tr.radius_m / self.grid.resolution_m)
+        else:
+            tr.plan_path = None
+            tr.corridor = None
+        return self._message(tr, reason, now, map_version)
+
+
+def _disc_offsets(radius_pts: float) -> np.ndarray:
+    k = int(np.floor(radius_pts))
+    di, dj = np.mgrid[-k:k + 1, -k:k + 1]
+    keep = di**2 + dj**2 <= radius_pts**2 + 1e-9
+    return np.stack([di[keep], dj[keep]], axis=1)
+
+
+def _remaining(path: np.ndarray | None, start_rc: tuple[int, int]) -> np.ndarray:
+    """The part of a raster path from its point nearest ``start_rc`` on, with the start prepended."""
+    if path is None or len(path) == 0:
+        return np.asarray([start_rc])
+    d = np.abs(path - np.asarray(start_rc)).max(axis=1)
+    k = int(np.argmin(d))
+    rest = path[k:]
+    if tuple(rest[0]) != tuple(start_rc):
+        rest = np.vstack([np.asarray([start_rc]), rest])
+    return rest

@@ -1,0 +1,247 @@
+"""The tiled CCD's coordinator: the workers' tiles stitched into one map, served and planned on.
+
+``ccd-server run --tiles COLSxROWS`` runs one worker process per tile (``MapService(tile=...)``)
+and this coordinator in the main process. Zenoh does all the routing:
+
+- the coordinator announces the layout on ``ccd/tiling``; nodes then publish each sensor's
+  readings on the key of every tile its cone reaches (``tiling.TileRouting``);
+- each worker applies its tile's readings and sends the sums of what changed on
+  ``ccd/tiles/{tile}/sums``, with its counters on ``ccd/tiles/{tile}/status``;
+- the coordinator writes the sums into a ``StitchedMap`` (equal to a single process's map, bit
+  for bit), and serves ``ccd/map``, ``ccd/status`` and ``ccd/map/updates`` from it; the
+  navigation service plans on it exactly as on the single-process map;
+- it tells the workers the robots' discs (``ccd/robot_discs``) for their echo filters.
+
+A worker whose liveliness token goes away has its tile cleared to indeterminate (never left
+safe on old evidence) until it, or its restart, sends the tile again. Readings a node still
+publishes on the untiled key are counted (``not_routed_to_a_tile``), never silently lost.
+
+Threads: Zenoh callbacks only push into an ``AsyncInbox``; state changes on the event loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import threading
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from wsn_common.io.bus import AsyncInbox, Bus
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import ConfigError, WsnError
+from wsn_common.geometry import Grid, scenario_sensors
+from ccd_server.mapping.map_core import map_arrays, npz_bytes
+from ccd_server.service.map_service import MapFeed, announce_tiling, fetch_truth, tiling_message
+from wsn_common.protocol import (
+    CcdStatus,
+    Keys,
+    RobotDiscs,
+    SensorAnnouncement,
+    TileSummary,
+    decode_tile_sums,
+    peek_reading_count,
+)
+from wsn_common.regions import DirtyRegion
+from ccd_server.mapping.registry import SensorRegistry
+from ccd_server.mapping.stitched_map import StitchedMap
+from wsn_common.tiling import TileLayout
+
+log = logging.getLogger("ccd_server.tiled")
+
+UNROUTED = "not_routed_to_a_tile"
+_COUNTERS = ("received", "applied", "filtered", "rejected", "dropped", "lost", "pending")
+
+
+class TiledMapService(MapFeed):
+    """Offers the navigation service what ``MapService`` offers: ``grid``, ``version``,
+    ``sets(region)``, ``set_robot_discs``, ``map_listeners``, ``robot_ids``, ``status()``."""
+
+    def __init__(self, cfg: ScenarioConfig, bus: Bus, layout: TileLayout) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.bus = bus
+        self.layout = layout
+        self.keys = Keys(cfg.network.prefix)
+        self.grid = Grid.from_config(cfg.area)
+        self.map = StitchedMap(self.grid.shape, cfg.aggregation)
+        self.sensors = scenario_sensors(cfg)
+        self.registry = SensorRegistry(self.sensors, cfg.ccd.placement_tolerance_m)
+        self.truth = np.zeros(self.grid.shape, dtype=np.uint8)
+        self.robot_ids: Callable[[], list[str]] = lambda: []
+        self.worker_status: dict[str, CcdStatus] = {}
+        self.workers_alive: set[str] = set()
+        self.started = time.time()
+        self._tile_version = {t.id: -1 for t in layout.tiles}
+        self._unrouted = 0
+        self._unrouted_lock = threading.Lock()
+        self._inbox: AsyncInbox | None = None
+        self._discs_pub = None
+
+    # ---- start-up -----------------------------------------------------------------------------
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._inbox = inbox = AsyncInbox(self._loop, self._on_messages)
+        k = self.keys
+        self._update_pub = self.bus.publisher(k.ccd_map_updates, json_payload=True)
+        self._discs_pub = self.bus.publisher(k.ccd_robot_discs, json_payload=True)
+        self.bus.subscribe(k.tile_sums_all, lambda key, p: inbox.push(("sums", key, p)))
+        self.bus.subscribe(k.tile_status_all, lambda key, p: inbox.push(("status", key, p)))
+        self.bus.subscribe(k.readings_all, self._on_unrouted)
+        self.bus.subscribe(k.sensors_all, lambda key, p: inbox.push(("announce", key, p)))
+        self.bus.subscribe(k.world_events_all, lambda key, p: inbox.push(("world", key, p)))
+        self.bus.liveliness_subscribe(
+            k.nodes_all, lambda key, alive: inbox.push(("node", k.last_segment(key), alive)))
+        self.bus.liveliness_subscribe(
+            k.tile_workers_all, lambda key, alive: inbox.push(("worker", k.last_segment(key), alive)))
+        self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.to_npz), False))
+        self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(lambda: self.status().to_bytes()), True))
+        self._tasks = [announce_tiling(self.bus, k, tiling_message(self.grid, self.layout)),
+                       asyncio.create_task(self._publish_loop(), name="updates")]
+        self._spawn(self._ask_placements, k.sensors_all)
+        self._spawn(self._refresh_truth)
+        log.info("tiled CCD up: %s tiles (%s) over raster %s", self.layout.spec,
+                 ", ".join(f"{t.id}={t.region.as_list()}" for t in self.layout.tiles), self.grid.shape)
+
+    async def stop(self) -> None:
+        await self._stop_tasks()
+        if self._inbox is not None:
+            self._inbox.close()
+
+    # ---- what the navigation service reads ------------------------------------------------------
+    @property
+    def version(self) -> int:
+        return self.map.version
+
+    def sets(self, region: DirtyRegion):
+        return self.map.sets(region)
+
+    def set_robot_discs(self, discs: np.ndarray) -> None:
+        d = np.asarray(discs, dtype=np.float64).reshape(-1, 3)
+        msg = RobotDiscs(discs=[tuple(float(v) for v in row) for row in d], stamp=time.time())
+        self._discs_pub.put(msg.to_bytes())
+
+    # ---- messages (on the loop) ------------------------------------------------------------------
+    def _on_unrouted(self, key: str, payload: bytes) -> None:
+        """Zenoh thread: a node publishing as if the CCD were one process. Counted, not applied."""
+        n = peek_reading_count(payload) or 0
+        with self._unrouted_lock:
+            first = self._unrouted == 0
+            self._unrouted += n
+        if first:
+            log.warning("node %s publishes on the untiled key %s: its readings reach no tile "
+                        "(it has not learnt the tiling yet, or runs another scenario)",
+                        self.keys.last_segment(key), key)
+
+    def _on_messages(self, items: list) -> None:
+        for kind, key, arg in items:
+            try:
+                if kind == "sums":
+                    self._on_sums(self.keys.tile_of(key), arg)
+                elif kind == "status":
+                    self.worker_status[self.keys.tile_of(key)] = CcdStatus.from_bytes(arg)
+                elif kind == "announce":
+                    self.registry.announce(SensorAnnouncement.from_bytes(arg))
+                elif kind == "node":
+                    if arg:
+                        self.registry.node_alive(key)
+                        self._spawn(self._ask_placements, self.keys.sensors(key))
+                    else:
+                        self.registry.node_dead(key)
+                elif kind == "worker":
+                    self._on_worker(key, arg)
+                elif kind == "world":
+                    self._spawn(self._refresh_truth)
+                elif kind == "truth":
+                    self.truth = arg
+            except (WsnError, ValueError) as err:
+                log.warning("ignored a %s message on %s: %s", kind, key, err)
+
+    def _on_sums(self, tile_id: str, payload: bytes) -> None:
+        tile = self.layout.tile(tile_id)  # ConfigError for a tile not ours
+        version, scale, region_list, sums = decode_tile_sums(payload)
+        region = DirtyRegion(*region_list)
+        if region.is_empty:
+            return
+        if region.intersection(tile.region) != region:
+            raise ValueError(f"tile {tile_id} sent sums for {region_list}, outside its {tile.region.as_list()}")
+        if version < self._tile_version[tile_id]:
+            return  # older than what we hold (a snapshot overtaken by an update)
+        self._tile_version[tile_id] = version
+        self._changed(self.map.write(region, sums, scale))
+
+    def _on_worker(self, tile_id: str, alive: bool) -> None:
+        try:
+            tile = self.layout.tile(tile_id)
+        except ConfigError:
+            log.warning("a worker for tile %s, which is not in the %s layout, is up", tile_id, self.layout.spec)
+            return
+        self._tile_version[tile_id] = -1  # a (re)started worker counts its versions afresh
+        if alive:
+            self.workers_alive.add(tile_id)
+            log.info("tile worker %s is up", tile_id)
+            self._spawn(self._ask_sums, tile_id)
+        else:
+            self.workers_alive.discard(tile_id)
+            log.warning("tile worker %s is gone: its tile %s is indeterminate until it is back",
+                        tile_id, tile.region.as_list())
+            self._changed(self.map.clear(tile.region))
+
+    # ---- background queries -------------------------------------------------------------------
+    def _ask_placements(self, selector: str) -> None:
+        for key, payload in self.bus.get(selector, 2.0):
+            self._inbox.push(("announce", key, payload))
+
+    def _ask_sums(self, tile_id: str) -> None:
+        for _key, payload in self.bus.get(self.keys.tile_sums(tile_id), 5.0):
+            self._inbox.push(("sums", self.keys.tile_sums(tile_id), payload))
+
+    def _refresh_truth(self) -> None:
+        truth = fetch_truth(self.bus, self.keys, self.grid)
+        if truth is not None:
+            self._inbox.push(("truth", "", truth))
+
+    # ---- views ----------------------------------------------------------------------------------
+    def status(self) -> CcdStatus:
+        """The workers' counters summed (a border sensor's reading counts in each tile it
+        reaches), plus the readings no tile received, and one summary per tile."""
+        totals = dict.fromkeys(_COUNTERS, 0)
+        reasons: dict[str, int] = {}
+        tiles, malformed = [], 0
+        for t in self.layout.tiles:
+            st = self.worker_status.get(t.id)
+            if st is None:
+                tiles.append(TileSummary(id=t.id, alive=t.id in self.workers_alive, map_version=0,
+                                         **{f"readings_{c}": 0 for c in _COUNTERS}))
+                continue
+            for c in _COUNTERS:
+                totals[c] += getattr(st, f"readings_{c}")
+            for r, v in st.rejected_reasons.items():
+                reasons[r] = reasons.get(r, 0) + v
+            malformed += st.batches_malformed
+            tiles.append(TileSummary(id=t.id, alive=t.id in self.workers_alive, map_version=st.map_version,
+                                     **{f"readings_{c}": getattr(st, f"readings_{c}") for c in _COUNTERS}))
+        with self._unrouted_lock:
+            unrouted = self._unrouted
+        if unrouted:
+            reasons[UNROUTED] = unrouted
+        return CcdStatus(
+            map_version=self.version, nodes_alive=len(self.registry.alive_nodes),
+            sensors_alive=self.registry.sensors_alive(), sensors_known=len(self.sensors),
+            readings_received=totals["received"] + unrouted, readings_applied=totals["applied"],
+            readings_filtered=totals["filtered"], readings_rejected=totals["rejected"] + unrouted,
+            readings_dropped=totals["dropped"], readings_lost=totals["lost"],
+            readings_pending=totals["pending"], batches_malformed=malformed,
+            uptime_s=time.time() - self.started, robots=self.robot_ids(), rejected_reasons=reasons,
+            tiles=tiles)
+
+    def to_npz(self) -> bytes:
+        """The map file of the stitched map (no log-odds baseline: workers do not keep one)."""
+        arrays = map_arrays(self.cfg, self.grid, self.map, None, self.truth)
+        arrays["map_version"] = np.asarray(self.version, dtype=np.int64)
+        return npz_bytes(arrays)
+
+
+__all__ = ["TiledMapService", "UNROUTED"]

@@ -1,0 +1,107 @@
+"""The CCD's navigation service: poses and goals in, waypoint plans out (asyncio shell).
+
+All planning logic lives in ``navigation.Navigator``; this module only moves messages. Map
+changes are accumulated as one dirty rectangle and handed to the navigator on each tick, so a
+burst of readings costs one cost-field diff, and plans go out at most once per
+``planner.replan_min_interval_s`` per robot.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+from wsn_common.io.bus import AsyncInbox, Bus
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import MessageError
+from ccd_server.planning.navigation import Navigator
+from wsn_common.protocol import Goal, Keys, Pose
+from wsn_common.regions import DirtyRegion
+
+log = logging.getLogger("ccd_server.nav")
+
+TICK_S = 0.01
+
+
+class NavService:
+    def __init__(self, cfg: ScenarioConfig, bus: Bus, maps) -> None:
+        """``maps``: a ``MapService`` or a tiled CCD's ``TiledMapService`` (``grid``, ``version``,
+        ``sets(region)``, ``set_robot_discs``, ``map_listeners``, ``robot_ids``)."""
+        self.cfg = cfg
+        self.bus = bus
+        self.maps = maps
+        self.keys = Keys(cfg.network.prefix)
+        self.nav = Navigator(cfg, maps.grid)
+        self._dirty = DirtyRegion.full(maps.grid.shape)
+        self._pubs: dict[str, object] = {}
+        self._task: asyncio.Task | None = None
+        self.malformed = 0
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        inbox = AsyncInbox(loop, self._on_messages)
+        k = self.keys
+        self.bus.subscribe(k.robot_pose_all, lambda key, p: inbox.push(("pose", key, p)))
+        self.bus.subscribe(k.robot_goal_all, lambda key, p: inbox.push(("goal", key, p)))
+        self.maps.map_listeners.append(self._on_map)
+        self.maps.robot_ids = lambda: sorted(self.nav.robots)
+        self._task = asyncio.create_task(self._loop(), name="nav")
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+
+    def _on_map(self, dirty: DirtyRegion) -> None:
+        self._dirty = self._dirty.union(dirty)
+
+    def _on_messages(self, items: list) -> None:
+        poses_changed = False
+        for kind, key, payload in items:
+            try:
+                rid = self.keys.robot_of(key)
+                if kind == "pose":
+                    self.nav.set_pose(rid, Pose.from_bytes(payload))
+                    poses_changed = True
+                else:
+                    goal = Goal.from_bytes(payload)
+                    self._sync_map()
+                    try:
+                        self.nav.set_goal(rid, goal)
+                    except ValueError as err:  # a well-formed goal we cannot plan to: say so
+                        log.warning("robot %s: goal refused: %s", rid, err)
+                        msg = self.nav.refuse_goal(rid, str(err), time.time(), self.maps.version)
+                        self._publisher(rid).put(msg.to_bytes())
+                        continue
+                    log.info("robot %s: new goal %s", rid, self.nav.robots[rid].goal_xy)
+            except (MessageError, ValueError) as err:
+                self.malformed += 1
+                log.warning("ignored %s message on %s: %s", kind, key, err)
+        if poses_changed:
+            self.maps.set_robot_discs(self.nav.robot_discs())
+
+    def _sync_map(self) -> None:
+        region, self._dirty = self._dirty, DirtyRegion.none()
+        if not region.is_empty:
+            sets = self.maps.sets(region)
+            self.nav.map_changed(region, sets.S, sets.U)
+
+    def _publisher(self, rid: str):
+        if rid not in self._pubs:
+            self._pubs[rid] = self.bus.publisher(self.keys.robot_path(rid), command=True, json_payload=True)
+        return self._pubs[rid]
+
+    async def _loop(self) -> None:
+        while True:
+            await asyncio.sleep(TICK_S)
+            self._sync_map()
+            now = time.time()
+            for rid, msg in self.nav.due(now, self.maps.version):
+                self._publisher(rid).put(msg.to_bytes())
+                if msg.reason != "refresh":
+                    log.info("robot %s: plan %d (%s) %d waypoints cost %.3f", rid, msg.plan_id,
+                             msg.reason, len(msg.waypoints), msg.cost)

@@ -1,0 +1,417 @@
+"""Typed configuration: one pydantic model tree for a whole scenario, loaded from TOML.
+
+Every tunable number of the system lives here with a named default; code takes these models,
+never bare literals. Units are in the field names (``_m`` metres, ``_s`` seconds, ``_deg``
+degrees, ``_hz`` hertz). A scenario file in ``configs/`` fills the tree; the CLI may override
+single fields with ``--set section.field=value``.
+
+``load_config`` turns every problem (missing file, TOML syntax, a wrong field) into one
+``ConfigError`` whose message names the field, so the CLI can print one line instead of a
+traceback.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from wsn_common.errors import ConfigError
+
+
+class _Model(BaseModel):
+    """Strict base: unknown keys are errors (a typo must not be silently ignored), and so are
+    NaN and infinite numbers."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+# --------------------------------------------------------------------------------------------
+# Area and sensors
+# --------------------------------------------------------------------------------------------
+
+
+class AreaConfig(_Model):
+    """The mapped floor: a rectangle split into square cells, each split into fine points."""
+
+    width_m: float = Field(5.0, gt=0)
+    height_m: float = Field(5.0, gt=0)
+    cell_m: float = Field(0.25, gt=0, description="cell side (the paper's grid), metres")
+    resolution_m: float = Field(0.025, gt=0, description="fine raster spacing, metres")
+
+    @model_validator(mode="after")
+    def _divisible(self) -> "AreaConfig":
+        for name, total in (("width_m", self.width_m), ("height_m", self.height_m)):
+            n = total / self.cell_m
+            if abs(n - round(n)) > 1e-6:
+                raise ValueError(f"{name}={total} is not a whole number of cells of {self.cell_m} m")
+        k = self.cell_m / self.resolution_m
+        if abs(k - round(k)) > 1e-6:
+            raise ValueError(
+                f"resolution_m={self.resolution_m} does not divide cell_m={self.cell_m}"
+            )
+        return self
+
+
+class SensorPlacement(_Model):
+    """One sensor given explicitly: position in the world frame and heading (0 = +x, CCW)."""
+
+    id: int = Field(ge=0)
+    x_m: float
+    y_m: float
+    heading_rad: float
+    aperture_deg: float | None = Field(None, gt=0, le=360)
+    max_range_m: float | None = Field(None, gt=0)
+
+
+class SensorLayoutConfig(_Model):
+    """Where the sensors are.
+
+    ``cell_corners``: the paper's Fig. 7 layout, 4 sensors per cell, one on each corner heading
+    diagonally into the cell. ``vertex_stride`` > 1 keeps only every n-th vertex in x and y
+    (a sparser deployment). ``explicit``: the ``sensors`` list, for real deployments.
+    """
+
+    kind: Literal["cell_corners", "explicit"] = "cell_corners"
+    vertex_stride: int = Field(1, ge=1)
+    sensors: list[SensorPlacement] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _explicit_has_sensors(self) -> "SensorLayoutConfig":
+        if self.kind == "explicit" and not self.sensors:
+            raise ValueError("kind='explicit' needs a non-empty 'sensors' list")
+        ids = [s.id for s in self.sensors]
+        if len(ids) != len(set(ids)):
+            raise ValueError("sensor ids in 'sensors' must be unique")
+        return self
+
+
+class SensorModelConfig(_Model):
+    """Oriolo's fuzzy sonar model (docs/MODEL.md) plus what the simulator needs to fake a sonar."""
+
+    k_e: float = Field(0.15, gt=0, lt=1, description="max empty membership of one reading")
+    k_o: float = Field(0.25, gt=0, lt=1, description="max occupied membership of one reading")
+    delta_r_m: float = Field(0.05, gt=0, description="half-width of the echo band, metres")
+    d_v_m: float = Field(1.2, description="radial modulation knee, metres")
+    aperture_deg: float = Field(90.0, gt=0, le=360, description="full cone angle")
+    max_range_m: float = Field(0.3, gt=0, description="no echo beyond this, metres")
+    angular_modulation: bool = Field(False, description="Oriolo's m(theta)=1-(theta/half)^2")
+    noise_std_m: float = Field(0.01, ge=0, description="Gaussian range noise (simulation)")
+    dropout_prob: float = Field(0.0, ge=0, le=1, description="chance a reading is not sent")
+    multipath_prob: float = Field(0.0, ge=0, le=1, description="chance of a too-long reading")
+    multipath_extra_m: float = Field(0.15, ge=0, description="max extra length of a multipath echo")
+
+
+# --------------------------------------------------------------------------------------------
+# Aggregation
+# --------------------------------------------------------------------------------------------
+
+
+class AggregationConfig(_Model):
+    """How readings are fused (docs/MODEL.md, "Many readings").
+
+    A sensor contributes at most its last ``window_readings`` readings, none older than
+    ``window_s``. ``drop_on_jump_m``: when a sensor's new range differs from its previous one by
+    more than this, or an echo appears or vanishes, its older window is dropped at once (a new
+    obstacle shows immediately); an echo within ``delta_r_m`` of the maximum range flickering
+    with "no echo" is noise, not a jump. ``None`` disables that.
+    """
+
+    union: Literal["dombi", "max", "algebraic_sum"] = "dombi"
+    dombi_lambda: float = Field(1.0, gt=0)
+    window_readings: int = Field(20, ge=1, le=1024)
+    window_s: float = Field(1.5, gt=0)
+    drop_on_jump_m: float | None = Field(0.1, gt=0)
+
+
+class BaselineConfig(_Model):
+    """The occupancy baselines the paper argues against (docs/MODEL.md, "Standard occupancy").
+
+    Elfes' log-odds grid: each reading adds ``log(p/(1-p)) - l0`` (l0 = 0 for a 0.5 prior) with
+    ``p = p_occupied`` in the echo band ``|rho - r| < delta_r`` and ``p = p_free`` in front of it;
+    log-odds are clamped to ``+-logodds_clamp``. The paper's binary grid marks a whole cell
+    occupied where any of its points has occupancy probability above ``occupied_probability``.
+    """
+
+    p_occupied: float = Field(0.7, gt=0.5, lt=1)
+    p_free: float = Field(0.35, gt=0, lt=0.5)
+    logodds_clamp: float = Field(10.0, gt=0)
+    occupied_probability: float = Field(0.5, gt=0, lt=1)
+
+
+# --------------------------------------------------------------------------------------------
+# World (simulation)
+# --------------------------------------------------------------------------------------------
+
+
+class RectShape(_Model):
+    type: Literal["rect"] = "rect"
+    min: tuple[float, float]
+    max: tuple[float, float]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "RectShape":
+        if not (self.min[0] < self.max[0] and self.min[1] < self.max[1]):
+            raise ValueError("rect needs min < max in both x and y")
+        return self
+
+
+class CircleShape(_Model):
+    type: Literal["circle"] = "circle"
+    center: tuple[float, float]
+    radius: float = Field(gt=0)
+
+
+class PolygonShape(_Model):
+    type: Literal["polygon"] = "polygon"
+    points: list[tuple[float, float]] = Field(min_length=3)
+
+
+Shape = Annotated[Union[RectShape, CircleShape, PolygonShape], Field(discriminator="type")]
+
+
+class ObstacleConfig(_Model):
+    """One obstacle of the simulated world.
+
+    Present from ``appear_s`` (scenario seconds, default: from the start) until
+    ``disappear_s`` (default: forever). ``appear_when_robot_in_cell``: instead of a time, the
+    obstacle appears when any robot's reported pose first lies in that cell (the paper's second
+    experiment: obstacles appear when the robot reaches cell 41).
+    """
+
+    id: str = Field(min_length=1)
+    shape: Shape
+    appear_s: float | None = Field(None, ge=0)
+    disappear_s: float | None = Field(None, ge=0)
+    appear_when_robot_in_cell: int | None = Field(None, ge=1)
+
+    @model_validator(mode="after")
+    def _times(self) -> "ObstacleConfig":
+        if self.appear_s is not None and self.appear_when_robot_in_cell is not None:
+            raise ValueError("give appear_s or appear_when_robot_in_cell, not both")
+        if (
+            self.appear_s is not None
+            and self.disappear_s is not None
+            and self.disappear_s <= self.appear_s
+        ):
+            raise ValueError("disappear_s must be after appear_s")
+        return self
+
+
+class WorldConfig(_Model):
+    obstacles: list[ObstacleConfig] = Field(default_factory=list)
+    seed: int = Field(0, description="seed of the sonar simulation's randomness")
+
+    @field_validator("obstacles")
+    @classmethod
+    def _unique_ids(cls, v: list[ObstacleConfig]) -> list[ObstacleConfig]:
+        ids = [o.id for o in v]
+        if len(ids) != len(set(ids)):
+            raise ValueError("obstacle ids must be unique")
+        return v
+
+
+# --------------------------------------------------------------------------------------------
+# Planning and robots
+# --------------------------------------------------------------------------------------------
+
+
+class PlannerConfig(_Model):
+    """Costs on the fine raster (docs/MODEL.md, "Planning on the fuzzy map")."""
+
+    safe_threshold: float = Field(0.5, gt=0, lt=1, description="S below this is not traversable")
+    risk_weight: float = Field(2.0, ge=0, description="w in step cost = length * (1 + w*U)")
+    cost_step: float = Field(0.05, gt=0, le=1, description="U is quantised to this step")
+    replan_min_interval_s: float = Field(0.05, ge=0, description="bounded replanning rate")
+    corridor_m: float = Field(0.1, ge=0, description="map changes this close to the path replan")
+    own_body_margin_m: float = Field(
+        0.05, ge=0, description="map points within robot radius + this of the robot are its own body"
+    )
+
+
+class RobotConfig(_Model):
+    """The demo robot (a disc) and its client's behaviour."""
+
+    radius_m: float = Field(0.08, gt=0)
+    max_speed_mps: float = Field(0.5, gt=0)
+    max_accel_mps2: float = Field(1.0, gt=0)
+    pose_rate_hz: float = Field(20.0, gt=0)
+    waypoint_tolerance_m: float = Field(0.03, gt=0)
+    stale_plan_s: float = Field(1.0, gt=0, description="stop when no valid plan for this long")
+    local_sensing_range_m: float = Field(0.5, gt=0, description="--local-only sensing range")
+    local_inflation_m: float = Field(
+        0.1, ge=0, description="--local-only: clearance kept from seen obstacles beyond the radius"
+    )
+    start_cell: int | None = Field(None, ge=1)
+    goal_cell: int | None = Field(None, ge=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Network and processes
+# --------------------------------------------------------------------------------------------
+
+
+class NetworkConfig(_Model):
+    """Zenoh session settings shared by every process of a scenario."""
+
+    prefix: str = Field("wsn", pattern=r"^[A-Za-z0-9_\-]+(/[A-Za-z0-9_\-]+)*$")
+    listen: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:0"],
+        description="every process listens (loopback, any free port) so gossip can link peers",
+    )
+    connect: list[str] = Field(default_factory=list)
+    multicast_scouting: bool = Field(False, description="off: peers meet only via endpoints")
+    gossip_scouting: bool = Field(
+        True, description="peers learn each other's endpoints over their links (not multicast)"
+    )
+    lease_s: float = Field(1.0, gt=0, description="a hung peer is declared dead after this")
+    connect_retry_max_s: float = Field(0.5, gt=0, description="retry period toward a missing peer")
+
+
+class NodesConfig(_Model):
+    """Sensor-node processes."""
+
+    rate_hz: float = Field(20.0, gt=0, le=1000)
+    count: int = Field(1, ge=1)
+
+
+class CcdConfig(_Model):
+    """The CCD service."""
+
+    update_publish_interval_s: float = Field(0.1, gt=0, description="map/updates rate bound")
+    expire_interval_s: float = Field(0.1, gt=0, description="how often stale evidence is swept")
+    max_pending_readings: int = Field(2_000_000, ge=1, description="beyond this, drop and count")
+    placement_tolerance_m: float = Field(1e-3, ge=0)
+    robot_echo_margin_m: float = Field(0.03, ge=0, description="echo this close to a robot is its own")
+    tiles: str | None = Field(
+        None, pattern=r"^[1-9][0-9]*x[1-9][0-9]*$",
+        description="COLSxROWS: shard the map over this many worker processes (run --tiles); "
+                    "None = one process")
+    worker_restarts: int = Field(3, ge=0, description="a tiled CCD restarts a dead worker this often")
+    tile_publish_interval_s: float = Field(
+        0.02, gt=0, description="a tile worker sends its changed sums to the coordinator this often")
+
+
+class ScenarioConfig(_Model):
+    """The root of the tree: everything one scenario file says."""
+
+    name: str = "scenario"
+    area: AreaConfig = Field(default_factory=AreaConfig)
+    sensors: SensorLayoutConfig = Field(default_factory=SensorLayoutConfig)
+    sensor_model: SensorModelConfig = Field(default_factory=SensorModelConfig)
+    aggregation: AggregationConfig = Field(default_factory=AggregationConfig)
+    baselines: BaselineConfig = Field(default_factory=BaselineConfig)
+    world: WorldConfig = Field(default_factory=WorldConfig)
+    planner: PlannerConfig = Field(default_factory=PlannerConfig)
+    robot: RobotConfig = Field(default_factory=RobotConfig)
+    network: NetworkConfig = Field(default_factory=NetworkConfig)
+    nodes: NodesConfig = Field(default_factory=NodesConfig)
+    ccd: CcdConfig = Field(default_factory=CcdConfig)
+
+    @model_validator(mode="after")
+    def _cells_in_area(self) -> "ScenarioConfig":
+        n_cells = round(self.area.width_m / self.area.cell_m) * round(
+            self.area.height_m / self.area.cell_m
+        )
+        for label, cell in (("robot.start_cell", self.robot.start_cell),
+                            ("robot.goal_cell", self.robot.goal_cell)):
+            if cell is not None and cell > n_cells:
+                raise ValueError(f"{label}={cell} is beyond the area's {n_cells} cells")
+        for ob in self.world.obstacles:
+            c = ob.appear_when_robot_in_cell
+            if c is not None and c > n_cells:
+                raise ValueError(f"obstacle {ob.id!r}: cell {c} is beyond the area's {n_cells} cells")
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------
+
+
+def _format_validation_error(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(root)"
+        lines.append(f"{source}: {loc}: {e['msg']}")
+    return "\n".join(lines)
+
+
+def _parse_override(text: str) -> tuple[list[str], Any]:
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} is not of the form section.field=value")
+    path, raw = text.split("=", 1)
+    keys = [k for k in path.strip().split(".") if k]
+    if not keys:
+        raise ConfigError(f"override {text!r} names no field")
+    raw = raw.strip()
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw  # a bare string such as union=max
+    return keys, value
+
+
+def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Return a copy of ``data`` with each ``a.b.c=value`` override set (value parsed as JSON)."""
+    out = json.loads(json.dumps(data))
+    for text in overrides:
+        keys, value = _parse_override(text)
+        node = out
+        for k in keys[:-1]:
+            nxt = node.setdefault(k, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"override {text!r}: {k!r} is not a section")
+            node = nxt
+        node[keys[-1]] = value
+    return out
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<config>") -> ScenarioConfig:
+    try:
+        return ScenarioConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err, source)) from None
+
+
+def load_config(path: str | Path | None, overrides: list[str] | None = None) -> ScenarioConfig:
+    """Load a scenario TOML file (or the defaults when ``path`` is None) and apply overrides."""
+    data: dict[str, Any] = {}
+    source = "<defaults>"
+    if path is not None:
+        p = Path(path)
+        source = str(p)
+        try:
+            data = tomllib.loads(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"{source}: no such file") from None
+        except OSError as err:
+            raise ConfigError(f"{source}: cannot read: {err.strerror}") from None
+        except tomllib.TOMLDecodeError as err:
+            raise ConfigError(f"{source}: invalid TOML: {err}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"{source}: not UTF-8 text") from None
+    if overrides:
+        data = apply_overrides(data, overrides)
+    return config_from_dict(data, source)
+
+
+def dump_config(cfg: ScenarioConfig) -> str:
+    """The config as JSON (for passing a fully resolved scenario to child processes)."""
+    return cfg.model_dump_json()
+
+
+def config_from_json(text: str) -> ScenarioConfig:
+    return config_from_dict(json.loads(text), "<json>")
+
+
+__all__ = [
+    "AreaConfig", "SensorPlacement", "SensorLayoutConfig", "SensorModelConfig",
+    "AggregationConfig", "BaselineConfig", "RectShape", "CircleShape", "PolygonShape", "Shape", "ObstacleConfig",
+    "WorldConfig", "PlannerConfig", "RobotConfig", "NetworkConfig", "NodesConfig", "CcdConfig",
+    "ScenarioConfig", "load_config", "config_from_dict", "apply_overrides", "dump_config",
+    "config_from_json",
+]

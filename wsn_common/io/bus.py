@@ -1,0 +1,239 @@
+"""The Zenoh glue: one thin adapter every process uses, and the bridge into asyncio.
+
+zenoh-python 1.x has no asyncio API; callbacks run on Zenoh's own threads (``docs/ZENOH.md``).
+``AsyncInbox`` buffers items under a lock in the callback and schedules **one** drain per burst
+on the event loop, handing the consumer a list: a ``call_soon_threadsafe`` per sample would cap
+throughput at ~50k msg/s.
+
+Topology: every process is a peer that listens on loopback (any free port) and connects to the
+endpoints it is given; gossip over those links lets peers that share a hub (usually the CCD)
+connect directly. Multicast scouting is off, so sessions meet only through explicit endpoints
+and tests on loopback never cross-talk. Close every ``Bus`` (it is a context manager): a process
+with an open callback subscriber hangs at exit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from wsn_common.config import NetworkConfig
+
+OCTET_STREAM = zenoh.Encoding.APPLICATION_OCTET_STREAM
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+def zenoh_config(
+    net: NetworkConfig,
+    *,
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    mode: str = "peer",
+) -> zenoh.Config:
+    """A Zenoh config from our ``NetworkConfig``; ``listen``/``connect`` override its lists."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(net.multicast_scouting))
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(net.gossip_scouting))
+    retry_ms = int(net.connect_retry_max_s * 1000)
+    conf.insert_json5(
+        "connect/retry",
+        json.dumps({"period_init_ms": min(100, retry_ms), "period_max_ms": retry_ms,
+                    "period_increase_factor": 1.5}),
+    )
+    lst = net.listen if listen is None else listen
+    con = net.connect if connect is None else connect
+    if lst:
+        conf.insert_json5("listen/endpoints", json.dumps(list(lst)))
+    if con:
+        conf.insert_json5("connect/endpoints", json.dumps(list(con)))
+    conf.insert_json5("transport/link/tx/lease", str(int(net.lease_s * 1000)))
+    return conf
+
+
+class Bus:
+    """Publish, subscribe, query and liveliness over one Zenoh session."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self._handles: list[Any] = []
+        self._closed = False
+
+    @classmethod
+    def open(
+        cls,
+        net: NetworkConfig,
+        *,
+        listen: list[str] | None = None,
+        connect: list[str] | None = None,
+        mode: str = "peer",
+    ) -> "Bus":
+        return cls(zenoh.open(zenoh_config(net, listen=listen, connect=connect, mode=mode)))
+
+    # ---- publishing --------------------------------------------------------------------------
+    def publisher(self, key: str, *, command: bool = False, json_payload: bool = False):
+        """A declared publisher. ``command``: real-time priority, blocking congestion control,
+        no batching (robot commands). Bulk data also blocks rather than drops, so no reading is
+        lost silently; the receiver counts what it cannot keep."""
+        pub = self.session.declare_publisher(
+            key,
+            encoding=JSON if json_payload else OCTET_STREAM,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME if command else zenoh.Priority.DATA,
+            express=command,
+        )
+        self._handles.append(pub)
+        return pub
+
+    def put(self, key: str, payload: bytes, *, json_payload: bool = True, command: bool = False) -> None:
+        self.session.put(
+            key,
+            payload,
+            encoding=JSON if json_payload else OCTET_STREAM,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME if command else zenoh.Priority.DATA,
+            express=command,
+        )
+
+    # ---- subscribing ----------------------------------------------------------------------
+    def subscribe(self, key: str, callback: Callable[[str, bytes], None]):
+        """``callback(key, payload_bytes)`` on a Zenoh thread for each sample."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            callback(str(sample.key_expr), sample.payload.to_bytes())
+
+        sub = self.session.declare_subscriber(key, on_sample)
+        self._handles.append(sub)
+        return sub
+
+    def queryable(self, key: str, handler: Callable[[str, str], tuple[bytes, bool] | None]):
+        """``handler(key, parameters) -> (payload, is_json)`` or None (no reply)."""
+
+        def on_query(query: zenoh.Query) -> None:
+            try:
+                result = handler(str(query.key_expr), str(query.parameters))
+            except Exception as err:  # never let a handler error kill the Zenoh thread silently
+                query.reply_err(f"{type(err).__name__}: {err}".encode())
+                return
+            if result is None:
+                return
+            payload, is_json = result
+            # reply on our own key, not the query's (possibly wildcard) one: replies to
+            # ``prefix/world/state/*`` from several nodes must stay distinct
+            query.reply(key, payload, encoding=JSON if is_json else OCTET_STREAM)
+
+        q = self.session.declare_queryable(key, on_query)
+        self._handles.append(q)
+        return q
+
+    def get(self, selector: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
+        """Blocking query: the (key, payload) of each successful reply."""
+        out = []
+        replies = self.session.get(selector, timeout=timeout_s,
+                                   consolidation=zenoh.ConsolidationMode.NONE)
+        for reply in replies:
+            if reply.ok is not None:
+                out.append((str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+        return out
+
+    # ---- liveliness ------------------------------------------------------------------------
+    def token(self, key: str):
+        tok = self.session.liveliness().declare_token(key)
+        self._handles.append(tok)
+        return tok
+
+    def liveliness_subscribe(self, key: str, callback: Callable[[str, bool], None], *, history: bool = True):
+        """``callback(key, alive)``: True when a token appears, False when it goes away."""
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            callback(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(key, on_sample, history=history)
+        self._handles.append(sub)
+        return sub
+
+    # ---- lifetime --------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for h in reversed(self._handles):
+            try:
+                h.undeclare()
+            except Exception:
+                pass
+        self._handles.clear()
+        self.session.close()
+
+    def __enter__(self) -> "Bus":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class AsyncInbox:
+    """Thread-safe buffer drained on the event loop, one drain per burst.
+
+    ``push`` is called from Zenoh threads; ``consumer(items)`` runs on the loop with everything
+    buffered since the previous drain. ``max_items`` bounds memory: beyond it ``push`` refuses
+    the item and ``on_overflow(item)`` is called (so the owner can count what it dropped).
+    """
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop,
+        consumer: Callable[[list], None],
+        *,
+        max_items: int = 1_000_000,
+        on_overflow: Callable[[Any], None] | None = None,
+    ) -> None:
+        self._loop = loop
+        self._consumer = consumer
+        self._lock = threading.Lock()
+        self._items: list = []
+        self._scheduled = False
+        self._max = max_items
+        self._on_overflow = on_overflow
+        self._closed = False
+
+    def push(self, item: Any) -> bool:
+        with self._lock:
+            if self._closed:
+                return False
+            if len(self._items) >= self._max:
+                full = True
+            else:
+                full = False
+                self._items.append(item)
+                schedule = not self._scheduled
+                self._scheduled = True
+        if full:
+            if self._on_overflow is not None:
+                self._on_overflow(item)
+            return False
+        if schedule:
+            try:
+                self._loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:  # loop closed during shutdown
+                return False
+        return True
+
+    def _drain(self) -> None:
+        with self._lock:
+            items, self._items = self._items, []
+            self._scheduled = False
+        if items:
+            self._consumer(items)
+
+    def close(self) -> list:
+        """Stop accepting; return what was still buffered."""
+        with self._lock:
+            self._closed = True
+            items, self._items = self._items, []
+        return items

@@ -1,0 +1,483 @@
+"""The wire contract: key expressions and message models, imported by all three packages.
+
+Everything that crosses Zenoh is defined here and documented in ``docs/PROTOCOL.md``:
+
+- sensor readings travel in a compact little-endian binary batch (``encode_readings`` /
+  ``decode_readings``);
+- everything robot-facing or control-related is UTF-8 JSON validated by a pydantic model, so a
+  client in any language can speak it (the JSON Schemas in ``docs/schemas/`` are generated from
+  these models by ``python -m wsn_common.protocol --write-schemas docs/schemas``).
+
+This module holds pure conversions only (bytes <-> models); it never touches a session.
+Decoding errors raise ``MessageError``; the I/O layer counts and drops them.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+import sys
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from wsn_common.config import Shape
+from wsn_common.errors import MessageError
+
+PROTOCOL_VERSION = 1
+NODE_ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
+ROBOT_ID_PATTERN = NODE_ID_PATTERN
+_ID_RE = re.compile(NODE_ID_PATTERN)
+
+
+# --------------------------------------------------------------------------------------------
+# Key expressions
+# --------------------------------------------------------------------------------------------
+
+
+class Keys:
+    """All key expressions of one deployment, under a configurable prefix (default ``wsn``)."""
+
+    def __init__(self, prefix: str = "wsn") -> None:
+        self.prefix = prefix.strip("/")
+        p = self.prefix
+        self.readings_all = f"{p}/readings/*"
+        self.nodes_all = f"{p}/nodes/*"
+        self.sensors_all = f"{p}/sensors/*"
+        self.world_commands = f"{p}/world/obstacles"
+        self.world_events_all = f"{p}/world/events/*"
+        self.world_state_all = f"{p}/world/state/*"
+        self.ccd_map = f"{p}/ccd/map"
+        self.ccd_status = f"{p}/ccd/status"
+        self.ccd_map_updates = f"{p}/ccd/map/updates"
+        self.robot_pose_all = f"{p}/robots/*/pose"
+        self.robot_goal_all = f"{p}/robots/*/goal"
+        self.robot_path_all = f"{p}/robots/*/path"
+        # the CCD's routing request to the nodes, and the tiled CCD's internal keys
+        self.ccd_tiling = f"{p}/ccd/tiling"
+        self.ccd_robot_discs = f"{p}/ccd/robot_discs"
+        self.tile_sums_all = f"{p}/ccd/tiles/*/sums"
+        self.tile_status_all = f"{p}/ccd/tiles/*/status"
+        self.tile_workers_all = f"{p}/ccd/workers/*"
+
+    @staticmethod
+    def _check(kind: str, ident: str) -> str:
+        if not _ID_RE.match(ident):
+            raise ValueError(f"{kind} id {ident!r} must match {NODE_ID_PATTERN}")
+        return ident
+
+    def readings(self, node_id: str) -> str:
+        return f"{self.prefix}/readings/{self._check('node', node_id)}"
+
+    def node_token(self, node_id: str) -> str:
+        return f"{self.prefix}/nodes/{self._check('node', node_id)}"
+
+    def sensors(self, node_id: str) -> str:
+        return f"{self.prefix}/sensors/{self._check('node', node_id)}"
+
+    def world_events(self, node_id: str) -> str:
+        return f"{self.prefix}/world/events/{self._check('node', node_id)}"
+
+    def world_state(self, node_id: str) -> str:
+        return f"{self.prefix}/world/state/{self._check('node', node_id)}"
+
+    def robot_pose(self, robot_id: str) -> str:
+        return f"{self.prefix}/robots/{self._check('robot', robot_id)}/pose"
+
+    def robot_goal(self, robot_id: str) -> str:
+        return f"{self.prefix}/robots/{self._check('robot', robot_id)}/goal"
+
+    def robot_path(self, robot_id: str) -> str:
+        return f"{self.prefix}/robots/{self._check('robot', robot_id)}/path"
+
+    def tile_readings(self, tile_id: str, node_id: str) -> str:
+        return f"{self.prefix}/tiles/{self._check('tile', tile_id)}/readings/{self._check('node', node_id)}"
+
+    def tile_readings_all(self, tile_id: str) -> str:
+        return f"{self.prefix}/tiles/{self._check('tile', tile_id)}/readings/*"
+
+    def tile_sums(self, tile_id: str) -> str:
+        return f"{self.prefix}/ccd/tiles/{self._check('tile', tile_id)}/sums"
+
+    def tile_status(self, tile_id: str) -> str:
+        return f"{self.prefix}/ccd/tiles/{self._check('tile', tile_id)}/status"
+
+    def tile_worker(self, tile_id: str) -> str:
+        return f"{self.prefix}/ccd/workers/{self._check('tile', tile_id)}"
+
+    def tile_of(self, key: str) -> str:
+        """The tile id in ``prefix/ccd/tiles/{id}/...`` keys."""
+        return self._id_after(key, ("ccd", "tiles"), "tile")
+
+    def last_segment(self, key: str) -> str:
+        """The id in ``prefix/kind/{id}`` keys."""
+        return str(key).rsplit("/", 1)[-1]
+
+    def robot_of(self, key: str) -> str:
+        """The robot id in ``prefix/robots/{id}/...`` keys."""
+        return self._id_after(key, ("robots",), "robot")
+
+    def _id_after(self, key: str, levels: tuple[str, ...], kind: str) -> str:
+        """The id in ``prefix/{levels}/{id}/...`` keys (at least one level after the id)."""
+        parts = str(key).split("/")
+        pre = self.prefix.split("/")
+        n, m = len(pre), len(pre) + len(levels)
+        if len(parts) < m + 2 or parts[:n] != pre or parts[n:m] != list(levels):
+            raise MessageError(f"not a {kind} key: {key}")
+        return parts[m]
+
+
+# --------------------------------------------------------------------------------------------
+# Readings: compact binary batch
+# --------------------------------------------------------------------------------------------
+
+READINGS_MAGIC = b"WSNR"
+_HEADER = struct.Struct("<4sBBHI")  # magic, version, flags, reserved, count
+READINGS_HEADER_SIZE = _HEADER.size  # 12 bytes
+READING_DTYPE = np.dtype(
+    [("sensor_id", "<u4"), ("seq", "<u4"), ("stamp", "<f8"), ("range_m", "<f4")], align=False
+)
+READING_SIZE = READING_DTYPE.itemsize  # 20 bytes
+NO_ECHO = float("nan")
+MAX_READINGS_PER_BATCH = 1_000_000
+
+
+def encode_readings(sensor_id, seq, stamp, range_m) -> bytes:
+    """One batch of readings as bytes. ``range_m`` NaN means "no echo"; arrays of equal length."""
+    sid = np.asarray(sensor_id)
+    n = int(sid.shape[0])
+    if n > MAX_READINGS_PER_BATCH:
+        raise ValueError(f"batch of {n} readings exceeds {MAX_READINGS_PER_BATCH}")
+    for name, arr in (("sensor_id", sid), ("seq", np.asarray(seq))):
+        if arr.size and (np.min(arr) < 0 or np.max(arr) > 2**32 - 1):
+            raise ValueError(f"{name} must fit in an unsigned 32-bit integer")
+    rec = np.empty(n, dtype=READING_DTYPE)
+    rec["sensor_id"] = sid
+    rec["seq"] = seq
+    rec["stamp"] = stamp
+    rec["range_m"] = range_m
+    return _HEADER.pack(READINGS_MAGIC, PROTOCOL_VERSION, 0, 0, n) + rec.tobytes()
+
+
+def decode_readings(payload: bytes | bytearray | memoryview) -> np.ndarray:
+    """Decode a batch into a structured array of ``READING_DTYPE`` (a copy, safe to keep).
+
+    Raises ``MessageError`` when the header is wrong or the length does not match the count.
+    Per-reading validity (known sensor, range inside [0, max range], finite stamp) is the
+    receiver's business: it knows the sensors.
+    """
+    buf = memoryview(payload)
+    if len(buf) < READINGS_HEADER_SIZE:
+        raise MessageError(f"readings payload of {len(buf)} bytes is shorter than its header")
+    magic, version, _flags, _res, count = _HEADER.unpack_from(buf, 0)
+    if magic != READINGS_MAGIC:
+        raise MessageError("readings payload has a wrong magic")
+    if version != PROTOCOL_VERSION:
+        raise MessageError(f"readings payload version {version} is not {PROTOCOL_VERSION}")
+    expected = READINGS_HEADER_SIZE + count * READING_SIZE
+    if len(buf) != expected:
+        raise MessageError(f"readings payload is {len(buf)} bytes, header says {expected}")
+    return np.frombuffer(buf, dtype=READING_DTYPE, count=count, offset=READINGS_HEADER_SIZE).copy()
+
+
+def peek_reading_count(payload: bytes | bytearray | memoryview) -> int | None:
+    """The count a batch header claims, or None when the header is unreadable (for accounting)."""
+    buf = memoryview(payload)
+    if len(buf) < READINGS_HEADER_SIZE:
+        return None
+    magic, _v, _f, _r, count = _HEADER.unpack_from(buf, 0)
+    return int(count) if magic == READINGS_MAGIC else None
+
+
+# --------------------------------------------------------------------------------------------
+# Tile sums: a tiled CCD worker's fixed-point map evidence, binary
+# --------------------------------------------------------------------------------------------
+
+TILE_SUMS_MAGIC = b"WSNT"
+_TILE_HEADER = struct.Struct("<4sBBHQdIIII")  # magic, version, flags, reserved, map version,
+TILE_SUMS_HEADER_SIZE = _TILE_HEADER.size      # scale, row0, row1, col0, col1 (global raster)
+
+
+def encode_tile_sums(map_version: int, scale: float, region, sums: np.ndarray) -> bytes:
+    """A rectangle of a tile's fixed-point sums: ``sums`` is int64 of shape (rows, cols, 2)
+    (transformed empty and occupied evidence times ``scale``), ``region`` its place in the
+    global raster ``[row0, row1, col0, col1]``."""
+    r0, r1, c0, c1 = (int(v) for v in region)
+    arr = np.ascontiguousarray(sums, dtype="<i8")
+    if arr.shape != (r1 - r0, c1 - c0, 2):
+        raise ValueError(f"sums of shape {arr.shape} do not fit region {[r0, r1, c0, c1]}")
+    return _TILE_HEADER.pack(TILE_SUMS_MAGIC, PROTOCOL_VERSION, 0, 0, int(map_version), float(scale),
+                             r0, r1, c0, c1) + arr.tobytes()
+
+
+def decode_tile_sums(payload: bytes | bytearray | memoryview) -> tuple[int, float, list[int], np.ndarray]:
+    """``(map_version, scale, region, sums (rows, cols, 2) int64)``; ``MessageError`` if malformed."""
+    buf = memoryview(payload)
+    if len(buf) < TILE_SUMS_HEADER_SIZE:
+        raise MessageError(f"tile sums payload of {len(buf)} bytes is shorter than its header")
+    magic, version, _f, _r, map_version, scale, r0, r1, c0, c1 = _TILE_HEADER.unpack_from(buf, 0)
+    if magic != TILE_SUMS_MAGIC or version != PROTOCOL_VERSION:
+        raise MessageError("tile sums payload has a wrong magic or version")
+    if r1 < r0 or c1 < c0 or not (scale > 0 and np.isfinite(scale)):
+        raise MessageError("tile sums header is inconsistent")
+    count = (r1 - r0) * (c1 - c0) * 2
+    if len(buf) != TILE_SUMS_HEADER_SIZE + 8 * count:
+        raise MessageError(f"tile sums payload is {len(buf)} bytes, header says "
+                           f"{TILE_SUMS_HEADER_SIZE + 8 * count}")
+    sums = np.frombuffer(buf, dtype="<i8", count=count, offset=TILE_SUMS_HEADER_SIZE)
+    return int(map_version), float(scale), [r0, r1, c0, c1], sums.reshape(r1 - r0, c1 - c0, 2).copy()
+
+
+# --------------------------------------------------------------------------------------------
+# JSON messages
+# --------------------------------------------------------------------------------------------
+
+
+class Message(BaseModel):
+    """Base of the JSON messages: unknown fields, NaN/inf and loosely typed values are refused
+    (``{"cell": true}`` or ``{"x": "1.5"}`` are errors, not coerced)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    def to_bytes(self) -> bytes:
+        return self.model_dump_json(exclude_none=True).encode("utf-8")
+
+    @classmethod
+    def from_bytes(cls, payload: bytes | bytearray | memoryview):
+        try:
+            return cls.model_validate_json(bytes(payload), strict=True)  # JSON types, exactly
+        except ValidationError as err:
+            first = err.errors()[0]
+            loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+            raise MessageError(f"{cls.__name__}: {loc}: {first['msg']}") from None
+
+
+class SensorInfo(Message):
+    """A sensor's placement as its node announces it (world frame, metres, radians)."""
+
+    id: int = Field(ge=0, le=2**32 - 1)
+    x_m: float
+    y_m: float
+    heading_rad: float
+    aperture_deg: float = Field(gt=0, le=360)
+    max_range_m: float = Field(gt=0)
+
+
+class SensorAnnouncement(Message):
+    """``{prefix}/sensors/{node_id}``: which sensors a node hosts (published at start, queryable)."""
+
+    node_id: str = Field(pattern=NODE_ID_PATTERN)
+    sensors: list[SensorInfo]
+    stamp: float
+
+
+class WorldCommand(Message):
+    """``{prefix}/world/obstacles`` (simulation only): add, remove or list obstacles at run time."""
+
+    op: Literal["add", "remove"]
+    id: str = Field(min_length=1, max_length=128)
+    shape: Shape | None = None
+
+    @model_validator(mode="after")
+    def _shape_for_add(self) -> "WorldCommand":
+        if self.op == "add" and self.shape is None:
+            raise ValueError("'add' needs a 'shape'")
+        if self.op == "remove" and self.shape is not None:
+            raise ValueError("'remove' takes no 'shape'")
+        return self
+
+
+class WorldEvent(Message):
+    """``{prefix}/world/events/{node_id}``: an obstacle appeared or disappeared in a node's world."""
+
+    node_id: str = Field(pattern=NODE_ID_PATTERN)
+    obstacle_id: str
+    op: Literal["appeared", "disappeared", "added", "removed"]
+    scenario_t: float
+    stamp: float
+
+
+class WorldState(Message):
+    """Reply of ``{prefix}/world/state/{node_id}``: the obstacles active in that node's world."""
+
+    node_id: str = Field(pattern=NODE_ID_PATTERN)
+    scenario_t: float
+    obstacles: list[dict]
+
+
+class CcdStatus(Message):
+    """Reply of ``{prefix}/ccd/status``.
+
+    Accounting: ``readings_received = readings_applied + readings_filtered + readings_rejected
+    + readings_dropped``; ``readings_pending`` are queued in the CCD at the moment of the query
+    and not counted in any of those yet. ``readings_filtered`` are readings whose echo
+    a known robot's footprint explains: not applied, the sensor's earlier evidence is held
+    (a robot must not block itself).
+    ``readings_lost`` never arrived: they are inferred from gaps in per-sensor sequence numbers.
+    A tiled CCD (``run --tiles``) lists its workers in ``tiles`` and sums their counters here;
+    a reading of a sensor whose cone crosses a tile border reaches, and is counted by, each
+    tile it concerns.
+    """
+
+    map_version: int
+    nodes_alive: int
+    sensors_alive: int
+    sensors_known: int
+    readings_received: int
+    readings_applied: int
+    readings_filtered: int
+    readings_rejected: int
+    readings_dropped: int
+    readings_lost: int
+    readings_pending: int
+    batches_malformed: int
+    uptime_s: float
+    robots: list[str] = Field(default_factory=list)
+    rejected_reasons: dict[str, int] = Field(default_factory=dict)
+    tiles: list[TileSummary] = Field(default_factory=list)
+
+
+class TileInfo(Message):
+    """One tile of a tiled CCD: ``region`` is ``[row0, row1, col0, col1]`` of the global raster."""
+
+    id: str = Field(pattern=NODE_ID_PATTERN)
+    region: list[int] = Field(min_length=4, max_length=4)
+
+
+class Tiling(Message):
+    """``{prefix}/ccd/tiling`` (published at CCD start, and queryable): where nodes publish.
+
+    With no ``tiles`` (a single-process CCD) nodes publish on ``{prefix}/readings/{node_id}``.
+    Otherwise each sensor's readings go to every tile its cone's bounding box meets, on
+    ``{prefix}/tiles/{tile_id}/readings/{node_id}``; ``raster_shape`` lets a node check that it
+    runs the CCD's scenario.
+    """
+
+    spec: str
+    raster_shape: list[int] = Field(min_length=2, max_length=2)
+    tiles: list[TileInfo] = Field(default_factory=list)
+    stamp: float
+
+
+class RobotDiscs(Message):
+    """``{prefix}/ccd/robot_discs``, tiled CCD coordinator -> its workers: the robots the map's
+    echo filter must know, ``[x, y, radius]`` in metres."""
+
+    discs: list[tuple[float, float, float]]
+    stamp: float
+
+
+class TileSummary(Message):
+    """One tile worker's accounting inside a tiled CCD's ``CcdStatus``."""
+
+    id: str
+    alive: bool
+    map_version: int
+    readings_received: int
+    readings_applied: int
+    readings_filtered: int
+    readings_rejected: int
+    readings_dropped: int
+    readings_lost: int
+    readings_pending: int
+
+
+class MapUpdate(Message):
+    """``{prefix}/ccd/map/updates``: a changed rectangle of the safe set, for viewers.
+
+    ``region`` is ``[row0, row1, col0, col1]`` (half-open raster indices, row 0 = top);
+    ``safe_u8_b64`` is the base64 of ``round(S * 255)`` as uint8, row-major over the region.
+    """
+
+    map_version: int
+    region: list[int] = Field(min_length=4, max_length=4)
+    shape: list[int] = Field(min_length=2, max_length=2)
+    resolution_m: float
+    safe_u8_b64: str
+    stamp: float
+
+
+class Pose(Message):
+    """``{prefix}/robots/{robot_id}/pose``, robot -> CCD (world frame, metres, radians, seconds)."""
+
+    x: float
+    y: float
+    theta: float = 0.0
+    stamp: float
+
+
+class Goal(Message):
+    """``{prefix}/robots/{robot_id}/goal``, robot or operator -> CCD: a point or a cell ID."""
+
+    x: float | None = None
+    y: float | None = None
+    cell: int | None = Field(None, ge=1)
+    radius_m: float | None = Field(None, gt=0, le=10)
+
+    @model_validator(mode="after")
+    def _point_or_cell(self) -> "Goal":
+        has_xy = self.x is not None and self.y is not None
+        if has_xy == (self.cell is not None):
+            raise ValueError("give either both 'x' and 'y', or 'cell'")
+        if (self.x is None) != (self.y is None):
+            raise ValueError("'x' and 'y' go together")
+        return self
+
+
+class PathMsg(Message):
+    """``{prefix}/robots/{robot_id}/path``, CCD -> robot.
+
+    ``reason`` is one of ``new_goal``, ``map_changed``, ``cheaper_path``, ``refresh``,
+    ``no_path``. An empty ``waypoints`` list comes with ``reason = "no_path"``.
+    """
+
+    plan_id: int = Field(ge=0)
+    map_version: int = Field(ge=0)
+    waypoints: list[tuple[float, float]]
+    cost: float
+    reason: str
+    stamp: float
+    detail: str | None = None
+
+
+JSON_MESSAGES: dict[str, type[Message]] = {
+    "SensorAnnouncement": SensorAnnouncement,
+    "WorldCommand": WorldCommand,
+    "WorldEvent": WorldEvent,
+    "WorldState": WorldState,
+    "CcdStatus": CcdStatus,
+    "MapUpdate": MapUpdate,
+    "Tiling": Tiling,
+    "RobotDiscs": RobotDiscs,
+    "Pose": Pose,
+    "Goal": Goal,
+    "PathMsg": PathMsg,
+}
+
+
+def json_schemas() -> dict[str, dict]:
+    """The JSON Schema of every JSON message, by model name."""
+    return {name: model.model_json_schema() for name, model in JSON_MESSAGES.items()}
+
+
+def write_schemas(folder: str | Path) -> list[Path]:
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, schema in json_schemas().items():
+        p = out / f"{name}.schema.json"
+        p.write_text(json.dumps(schema, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+        written.append(p)
+    return written
+
+
+if __name__ == "__main__":  # python -m wsn_common.protocol --write-schemas docs/schemas
+    if len(sys.argv) == 3 and sys.argv[1] == "--write-schemas":
+        for p in write_schemas(sys.argv[2]):
+            print(p)
+    else:
+        print("usage: python -m wsn_common.protocol --write-schemas FOLDER", file=sys.stderr)
+        sys.exit(2)
