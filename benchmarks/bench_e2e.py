@@ -111,7 +111,7 @@ class Observer:
     """This process's Zenoh peer: plans, poses and world events of the run, with receipt times."""
 
     def __init__(self, cfg, endpoint: str) -> None:
-        from wsn_common.io.bus import Bus
+        from wsn_common.io.zenoh_bus import Bus
         from wsn_common.protocol import Keys
 
         self.keys = Keys(cfg.network.prefix)

@@ -104,7 +104,7 @@ def _cpu_s(pids: list[int]) -> float:
 
 
 def one_run(mode: str | None, rounds: int, physics, workdir: Path, tag: str) -> dict:
-    from wsn_common.io.bus import Bus
+    from wsn_common.io.zenoh_bus import Bus
     from wsn_common.config import load_config
     from wsn_common.geometry import scenario_sensors
     from sensor_nodes.node import SensorNode

@@ -76,7 +76,7 @@ def _stop_on_signals() -> asyncio.Event:
 
 
 async def _serve(cfg, args) -> int:
-    from wsn_common.io.bus import Bus
+    from wsn_common.io.zenoh_bus import Bus
     from ccd_server.service.map_service import MapService
 
     listen, connect = network_overrides(cfg, args)
@@ -156,7 +156,7 @@ def concrete_endpoint(ep: str) -> str:
 
 
 async def _serve_tile(cfg, args) -> int:
-    from wsn_common.io.bus import Bus
+    from wsn_common.io.zenoh_bus import Bus
     from ccd_server.service.map_service import MapService
     from ccd_server.tools.warmup import compile_kernels
 

@@ -53,7 +53,7 @@ def parse_place(text: str, grid: Grid, what: str) -> tuple[float, float, int | N
 def cmd_run(args) -> int:
     import re
 
-    from wsn_common.io.bus import Bus
+    from wsn_common.io.zenoh_bus import Bus
 
     from robot_client.client import RobotClient
 

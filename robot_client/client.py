@@ -18,7 +18,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from wsn_common.io.bus import Bus
+from wsn_common.io.zenoh_bus import Bus
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError
 from wsn_common.geometry import Grid

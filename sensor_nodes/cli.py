@@ -44,7 +44,7 @@ log = logging.getLogger("sensor_nodes")
 
 
 def _run_one(cfg: ScenarioConfig, args) -> int:
-    from wsn_common.io.bus import Bus
+    from wsn_common.io.zenoh_bus import Bus
 
     from sensor_nodes.node import SensorNode, node_id_for, node_share
 
@@ -201,7 +201,7 @@ def _wait_for_nodes(bus, keys: Keys, deadline: float) -> list[WorldState]:
 
 
 def cmd_world(args) -> int:
-    from wsn_common.io.bus import Bus
+    from wsn_common.io.zenoh_bus import Bus
 
     cfg = load_scenario(args)
     keys = Keys(cfg.network.prefix)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wsn_common.io.bus import Bus
+from wsn_common.io.zenoh_bus import Bus
 from ccd_server.mapping.cones import ConeFootprints
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import WsnError

@@ -16,7 +16,7 @@ import pytest
 from wsn_common.io import cli as cli_common
 
 from ccd_server import cli as ccd_cli
-from wsn_common.io.bus import Bus
+from wsn_common.io.zenoh_bus import Bus
 from robot_client import cli as robot_cli
 from sensor_nodes import cli as nodes_cli
 

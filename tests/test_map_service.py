@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from wsn_common.io.bus import Bus
+from wsn_common.io.zenoh_bus import Bus
 from wsn_common.config import config_from_dict
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, scenario_sensors

@@ -343,7 +343,7 @@ def test_example_is_small_and_self_contained():
 
 def test_example_follows_a_plan_from_a_fake_ccd(endpoint, net):
     """Play the CCD: check the example's goal and poses against our models, send it a plan."""
-    from wsn_common.io.bus import Bus
+    from wsn_common.io.zenoh_bus import Bus
 
     k = Keys("t1")
     start, goal = (1.0, 1.0), (1.3, 1.4)

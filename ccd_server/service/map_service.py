@@ -17,7 +17,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from wsn_common.io.bus import AsyncInbox, Bus
+from wsn_common.io.inbox import AsyncInbox
+from wsn_common.io.zenoh_bus import Bus
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError
 from wsn_common.geometry import Grid

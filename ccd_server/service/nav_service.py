@@ -12,7 +12,8 @@ import asyncio
 import logging
 import time
 
-from wsn_common.io.bus import AsyncInbox, Bus
+from wsn_common.io.inbox import AsyncInbox
+from wsn_common.io.zenoh_bus import Bus
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError
 from ccd_server.planning.navigation import Navigator

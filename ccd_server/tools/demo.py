@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from wsn_common.io.bus import Bus
+from wsn_common.io.zenoh_bus import Bus
 from wsn_common.io.cli import exit_on_config_error, setup_logging
 from wsn_common.config import load_config
 from wsn_common.geometry import Grid, scenario_sensors
