@@ -230,6 +230,12 @@ class PlannerConfig(_Model):
     own_body_margin_m: float = Field(
         0.05, ge=0, description="map points within robot radius + this of the robot are its own body"
     )
+    cheaper_fraction: float = Field(
+        0.02, ge=0, lt=1, description="a repaired path must be this much cheaper to replace the current one")
+    block_hysteresis: float = Field(
+        0.1, ge=0, lt=1, description="S margin below the safe threshold that makes a current plan blocked")
+    waypoint_cost_tolerance: float = Field(
+        0.05, ge=0, description="a waypoint shortcut may cost this fraction more than the raster path")
 
 
 class RobotConfig(_Model):
@@ -245,6 +251,7 @@ class RobotConfig(_Model):
     local_inflation_m: float = Field(
         0.1, ge=0, description="--local-only: clearance kept from seen obstacles beyond the radius"
     )
+    goal_resend_s: float = Field(0.5, gt=0, description="re-send the goal this often until a plan comes")
     start_cell: int | None = Field(None, ge=1)
     goal_cell: int | None = Field(None, ge=1)
 
@@ -269,6 +276,7 @@ class NetworkConfig(_Model):
     )
     lease_s: float = Field(1.0, gt=0, description="a hung peer is declared dead after this")
     connect_retry_max_s: float = Field(0.5, gt=0, description="retry period toward a missing peer")
+    query_timeout_s: float = Field(2.0, gt=0, description="how long a query waits for its replies")
 
 
 class NodesConfig(_Model):
@@ -293,6 +301,16 @@ class CcdConfig(_Model):
     worker_restarts: int = Field(3, ge=0, description="a tiled CCD restarts a dead worker this often")
     tile_publish_interval_s: float = Field(
         0.02, gt=0, description="a tile worker sends its changed sums to the coordinator this often")
+    tiling_repeat_s: float = Field(1.0, gt=0, description="the routing announcement (ccd/tiling) is repeated this often")
+    query_reply_timeout_s: float = Field(
+        5.0, gt=0, description="a queryable waits this long for the event loop to compute its reply")
+    max_pending_batches: int = Field(
+        200_000, ge=1, description="a hard bound on queued reading samples (readings: max_pending_readings)")
+    max_readings_per_step: int = Field(50_000, ge=1, description="readings applied per event-loop step")
+    nav_tick_s: float = Field(0.01, gt=0, description="the navigation loop's period")
+    worker_watch_interval_s: float = Field(
+        0.5, gt=0, description="how often the tiled CCD checks its workers (and a worker its parent)")
+    worker_stop_grace_s: float = Field(5.0, gt=0, description="a worker that has not exited this long after SIGTERM is killed")
 
 
 class ScenarioConfig(_Model):

@@ -18,6 +18,7 @@ import json
 import re
 import struct
 import sys
+from enum import StrEnum
 from pathlib import Path
 from typing import Literal
 
@@ -427,18 +428,39 @@ class Goal(Message):
         return self
 
 
+class PlanReason(StrEnum):
+    """Why a plan message was sent (``PathMsg.reason``); docs/PROTOCOL.md explains each."""
+
+    NEW_GOAL = "new_goal"  # the first plan for a new goal
+    MAP_CHANGED = "map_changed"  # the current plan was blocked (or touched) by a map change
+    CHEAPER_PATH = "cheaper_path"  # a path cheaper by planner.cheaper_fraction was found
+    REFRESH = "refresh"  # the same plan again, so it does not go stale
+    NO_PATH = "no_path"  # no plan: stop and wait for a newer one (``detail`` says why)
+    LOCAL_REPLAN = "local_replan"  # a --local-only robot's own plan (never sent by the CCD)
+
+
+class NoPathDetail(StrEnum):
+    """Why there is no path (``PathMsg.detail`` of a ``no_path`` plan)."""
+
+    OUTSIDE = "outside"  # the start or the goal is off the map
+    START_LETHAL = "start_lethal"  # the robot's footprint at its start touches unsafe points
+    GOAL_LETHAL = "goal_lethal"  # the footprint at the goal touches unsafe points
+    UNREACHABLE = "unreachable"  # both ends are free but no safe path joins them
+    NO_PLAN = "no plan"  # the CCD has no plan yet (no pose or no map)
+
+
 class PathMsg(Message):
     """``{prefix}/robots/{robot_id}/path``, CCD -> robot.
 
-    ``reason`` is one of ``new_goal``, ``map_changed``, ``cheaper_path``, ``refresh``,
-    ``no_path``. An empty ``waypoints`` list comes with ``reason = "no_path"``.
+    ``reason`` is a ``PlanReason``. An empty ``waypoints`` list comes with ``reason = "no_path"``
+    and a ``detail`` from ``NoPathDetail``.
     """
 
     plan_id: int = Field(ge=0)
     map_version: int = Field(ge=0)
     waypoints: list[tuple[float, float]]
     cost: float
-    reason: str
+    reason: PlanReason
     stamp: float
     detail: str | None = None
 
