@@ -1,10 +1,19 @@
 # Two commands do all set-up on a fresh machine: `make demo` and `make test`.
+#
+# Run outputs go to out/ (ignored by git), so a clone stays clean: `make demo` -> out/demo,
+# `make figures` -> out/figures, `make bench` -> out/bench/results.json. The committed
+# docs/figures/* and benchmarks/results.json are published results; they change only on
+# purpose, with `make publish-figures` (both experiments into docs/figures) and
+# `make publish-bench` (the benchmark suite into benchmarks/results.json).
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+BENCH_STAMP := $(VENV)/.installed-bench
+OUT := out
+STATIC_SCENARIOS := paper_static paper_static_literal
 
-.PHONY: demo test bench venv clean figures
+.PHONY: demo test bench venv clean figures publish-figures publish-bench
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -12,21 +21,38 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
+# the bench extra on top of the test install, once per change of pyproject.toml
+$(BENCH_STAMP): $(STAMP)
+	$(PY) -m pip install --quiet -e '.[test,bench]'
+	touch $(BENCH_STAMP)
+
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m ccd_server.tools.demo --config configs/paper_dynamic.toml --out docs/figures
+	$(PY) -m ccd_server.tools.demo --config configs/paper_dynamic.toml --out $(OUT)/demo
 
 test: $(STAMP)
+	$(PY) -m mypy
 	$(PY) -m pytest -q
 
-bench: $(STAMP)
-	$(PY) -m pip install --quiet -e '.[test,bench]'
+bench: $(BENCH_STAMP)
+	$(PY) benchmarks/run_all.py --out $(OUT)/bench/results.json
+
+# the paper's first experiment; FIGURES=docs/figures is what publish-figures passes
+FIGURES ?= $(OUT)/figures
+figures: $(STAMP)
+	mkdir -p $(FIGURES) $(OUT)/maps
+	for s in $(STATIC_SCENARIOS); do \
+	  $(VENV)/bin/ccd-server build-map --config configs/$$s.toml --rounds 20 \
+	    --out $(OUT)/maps/$$s.npz --png $(FIGURES)/$$s.png || exit 1; \
+	done
+
+publish-figures: $(STAMP)
+	$(MAKE) figures FIGURES=docs/figures
+	$(PY) -m ccd_server.tools.demo --config configs/paper_dynamic.toml --out docs/figures
+
+publish-bench: $(BENCH_STAMP)
 	$(PY) benchmarks/run_all.py --out benchmarks/results.json
 
-figures: $(STAMP)
-	$(VENV)/bin/ccd-server build-map --config configs/paper_static.toml --rounds 20 --out /tmp/paper_static.npz --png docs/figures/paper_static.png
-	$(VENV)/bin/ccd-server build-map --config configs/paper_static_literal.toml --rounds 20 --out /tmp/paper_static_literal.npz --png docs/figures/paper_static_literal.png
-
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache $(OUT)

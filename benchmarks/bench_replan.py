@@ -23,8 +23,9 @@ must equal the optimum too). pyastar2d has a different cost model -- node weight
 the weight of the cell entered) and its own diagonal rule -- so it is a timing comparison only;
 its path is priced on our graph for information.
 
-The repair is broken down by wrapping the planner's compiled kernels (``_dsl_touch``,
-``_dsl_compute``, ``_extract``, ``_make_plan``) with timers when they exist.
+The repair is broken down by wrapping the calls ``wsn_common.gridsearch.dstar_lite`` makes into
+its compiled kernels (``_dsl_touch``, ``_dsl_compute``, ``extract_path``, ``make_plan``) with
+timers when they exist.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ TAIL_PTS = 20           # the box must leave this much path behind it (not on th
 REL_TOL = 1e-9
 WINDOW = 20             # readings per sensor window in the default AggregationConfig (checked in run)
 SEED = 11
-_KERNELS = ("_dsl_touch", "_dsl_compute", "_extract", "_make_plan")
+_KERNELS = ("_dsl_touch", "_dsl_compute", "extract_path", "make_plan")
 
 
 def _scenario():
@@ -115,7 +116,7 @@ def _warm_up(IncrementalPlanner, astar, pyastar2d) -> None:
 
 
 class KernelTimers:
-    """Wraps the planner module's compiled kernels with timers (seconds summed per name)."""
+    """Wraps the kernel calls of the D* Lite module with timers (seconds summed per name)."""
 
     def __init__(self, module) -> None:
         self.module = module
@@ -150,13 +151,12 @@ def run(quick: bool) -> dict:
     import pyastar2d
     from scipy.sparse.csgraph import dijkstra
 
-    import wsn_common.gridsearch as planner_module
+    import wsn_common.gridsearch.dstar_lite as planner_module
     from wsn_common.config import WorldConfig
     from ccd_server.planning.costmap import CostField
     from ccd_server.mapping.fuzzy_map import FuzzyMap
     from wsn_common.geometry import Grid, scenario_sensors
-    from ccd_server.planning.navigation import path_cost
-    from wsn_common.gridsearch import IncrementalPlanner, Plan, astar
+    from wsn_common.gridsearch import IncrementalPlanner, Plan, astar, path_cost
     from wsn_common.cone_geometry import first_hit_distance
     from sensor_nodes.sonar import SonarSimulator
     from wsn_common.world import World
@@ -324,8 +324,8 @@ def _report(quick, n_events, ev, mismatches, scipy_mismatch, closed, regoals, st
             row("  IncrementalPlanner.plan", "plan", False)]
     labels = {"_dsl_touch": "    in update: rhs of the changed points (_dsl_touch)",
               "_dsl_compute": "    in plan: D* Lite search (_dsl_compute)",
-              "_extract": "    in plan: path read-out (_extract)",
-              "_make_plan": "    in plan: waypoints + packaging (_make_plan)"}
+              "extract_path": "    in plan: path read-out (extract_path)",
+              "make_plan": "    in plan: waypoints + packaging (make_plan)"}
     rows += [row(labels[n], "k" + n, False) for n in kernels if ev.get("k" + n)]
     rows += [row("our astar from scratch (numba)", "astar"),
              row("pyastar2d from scratch (C++)", "pyastar2d"),

@@ -64,16 +64,19 @@ def _simulate(cfg, rounds: int):
 
 def _payloads(node, physics, rounds: int, t0: float) -> tuple[list[tuple[object, bytes]], dict[str, int]]:
     """Every batch of the run, in publishing order, routed and batched by the node itself
-    (``SensorNode.batches``, as in its ``tick``); and readings per route (tile id, or 'untiled')."""
+    (``SensorNode.batches``, as in its ``tick``), each with a publisher on its key; and readings
+    per route (tile id, or 'untiled')."""
     period = 1.0 / node.cfg.nodes.rate_hz
-    out, per_route = [], {}
+    out, per_route, publishers = [], {}, {}
     for k in range(rounds):
         sent, ranges = physics[k % len(physics)]
         seq = np.full(sent.size, k, dtype=np.int64)
         stamps = np.full(sent.size, t0 + k * period)
-        for route, pub, payload, n in node.batches(node.sensors.ids[sent], seq, stamps, ranges, sent):
-            out.append((pub, payload))
-            per_route[route] = per_route.get(route, 0) + n
+        for batch in node.batches(node.sensors.ids[sent], seq, stamps, ranges, sent):
+            if batch.key not in publishers:
+                publishers[batch.key] = node.bus.publisher(batch.key)
+            out.append((publishers[batch.key], batch.payload))
+            per_route[batch.route] = per_route.get(batch.route, 0) + batch.n_readings
     return out, per_route
 
 
@@ -134,8 +137,8 @@ def one_run(mode: str | None, rounds: int, physics, workdir: Path, tag: str) -> 
             node.start()
 
             def routed():
-                node._apply_inbox()
-                return (node._routes is not None) == tiled
+                node.apply_inbox()
+                return node.routing.tiled == tiled
 
             if not wait_until(routed, timeout_s=10, interval_s=0.05):
                 raise RuntimeError("the node did not learn the CCD's routing")

@@ -22,14 +22,14 @@ import argparse
 import json
 import os
 import platform
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Callable, Sequence
+
+from wsn_common.io.endpoints import free_endpoint
+from wsn_common.io.supervisor import Supervisor
 
 ROOT = Path(__file__).resolve().parent.parent
 _T0 = time.monotonic()
@@ -167,38 +167,39 @@ def machine_line(info: dict) -> str:
 
 
 # ---- processes and endpoints -----------------------------------------------------------------------
-def free_endpoint() -> str:
-    """A loopback TCP endpoint on a port that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+class _ChildHandle:
+    """What a benchmark needs of one child: whether it is still running, and its pid."""
+
+    def __init__(self, supervisor: Supervisor, name: str) -> None:
+        self._supervisor = supervisor
+        self._name = name
+
+    @property
+    def pid(self) -> int:
+        return self._supervisor.pid(self._name)
+
+    def poll(self) -> int | None:
+        return self._supervisor.returncode(self._name)
 
 
 class Processes:
-    """Child processes of one run (``python -m module ...``), logs to files, always stopped."""
+    """Child processes of one run (``python -m module ...``), logs to files, always stopped
+    (``wsn_common.io.supervisor``: SIGTERM, then SIGKILL after ``stop_grace_s``)."""
 
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
+    def __init__(self, stop_grace_s: float = 10.0) -> None:
+        self.stop_grace_s = stop_grace_s
+        self._children = Supervisor(stop_grace_s=stop_grace_s, kind="benchmark process")
+        self._count = 0
 
-    def start(self, args: list[str], log_path: Path) -> subprocess.Popen:
-        log = open(log_path, "wb")
-        p = subprocess.Popen([sys.executable, "-m", *args], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, env=os.environ.copy())
-        log.close()
-        self.procs.append(p)
-        return p
+    def start(self, args: list[str], log_path: Path) -> _ChildHandle:
+        name = f"{self._count}:{args[0]}"
+        self._count += 1
+        self._children.start(name, [sys.executable, "-m", *args], log_path=log_path, cwd=ROOT)
+        return _ChildHandle(self._children, name)
 
-    def stop(self, timeout_s: float = 10.0) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs:
-            try:
-                p.wait(timeout=timeout_s)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        self.procs.clear()
+    def stop(self) -> None:
+        self._children.stop()
+        self._children = Supervisor(stop_grace_s=self.stop_grace_s, kind="benchmark process")
 
     def __enter__(self) -> "Processes":
         return self
@@ -219,6 +220,10 @@ def wait_until(pred: Callable[[], object], timeout_s: float, interval_s: float =
 
 
 # ---- entry point of a single benchmark ----------------------------------------------------------------
+__all__ = ["Processes", "ROOT", "free_endpoint", "fmt", "machine_info", "machine_line", "main", "markdown",
+           "median", "percentile", "say", "spread", "table", "target", "timed", "wait_until"]
+
+
 def main(run: Callable[..., dict], doc: str | None, flags: dict[str, str] | None = None) -> int:
     """Command line of one benchmark: ``--quick``, ``--json-out FILE`` and its own boolean ``flags``
     (name -> help), passed to ``run`` as keyword arguments."""

@@ -2,12 +2,14 @@
 
 ::
 
-    .venv/bin/python benchmarks/run_all.py [--quick] [--only NAME[,NAME]] [--out benchmarks/results.json]
+    .venv/bin/python benchmarks/run_all.py [--quick] [--only NAME[,NAME]] [--out out/bench/results.json]
 
 Each benchmark runs in its own interpreter (``benchmarks/bench_*.py --json-out ...``), bounded
 by a timeout, with its progress lines passed through on stderr; a benchmark that fails is
 reported as failed and the others still run. The whole suite takes about 4 minutes on a
-2-core machine (``--quick``: about 1 minute).
+2-core machine (``--quick``: about 1 minute). Results go to ``out/bench/results.json`` (ignored
+by git); ``benchmarks/results.json`` is the published run, rewritten only on purpose
+(``make publish-bench``, i.e. ``--out benchmarks/results.json``).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from pathlib import Path
 from common import ROOT, fmt, machine_info, machine_line, markdown, say
 
 BENCHMARKS = ["bench_map_kernel", "bench_replan", "bench_ingest", "bench_e2e", "bench_scaleout"]
+DEFAULT_OUT = ROOT / "out" / "bench" / "results.json"
 TIMEOUT_S = {"bench_map_kernel": 240, "bench_replan": 240, "bench_ingest": 300, "bench_e2e": 360,
              "bench_scaleout": 300}
 
@@ -51,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fast smoke run of every benchmark")
     ap.add_argument("--only", default=None, help="comma-separated benchmark names (default: all)")
-    ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results.json"))
+    ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"results JSON (default: {DEFAULT_OUT.relative_to(ROOT)})")
     args = ap.parse_args(argv)
     names = BENCHMARKS if not args.only else [n.strip() for n in args.only.split(",")]
     unknown = [n for n in names if n not in BENCHMARKS]
@@ -88,6 +91,7 @@ def main(argv: list[str] | None = None) -> int:
            "seconds": round(total, 1), "quick": args.quick,
            "targets_met": n_met, "targets": n_all,
            "benchmarks": {r["name"]: r for r in results}}
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     print(f"results: {args.out}")
     return 0 if all("error" not in r for r in results) else 1

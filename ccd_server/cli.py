@@ -2,11 +2,12 @@
 
 ::
 
-    ccd-server build-map --config FILE --rounds N --out map.npz [--png map.png]
+    ccd-server build-map --config FILE --rounds N [--out out/maps/NAME.npz] [--png map.png]
     ccd-server run --config FILE [--listen EP] [--connect EP] [--no-nav] [--tiles COLSxROWS]
     ccd-server tile-worker --config FILE --tiles COLSxROWS --tile ID --connect EP
 
-``build-map`` is the paper's first experiment offline (one process, no network). ``run`` is the
+``build-map`` is the paper's first experiment offline (one process, no network; it writes under
+``out/`` unless told otherwise, so the published ``docs/figures`` change only on purpose). ``run`` is the
 live asyncio service: the fuzzy global map from the sensor network, and robot navigation on it.
 With ``--tiles`` the map is sharded over one worker process per tile (``tile-worker``, started
 and supervised by ``run``) and the main process stitches, serves and plans (``tiled_service``).
@@ -21,21 +22,28 @@ import logging
 import os
 import re
 import signal
-import socket
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from wsn_common.io.cli import add_common_options, load_scenario, network_overrides, run_cli
+from wsn_common.io.cli import (
+    add_command,
+    add_common_options,
+    load_scenario,
+    make_parser,
+    network_overrides,
+    run_cli,
+)
+from wsn_common.io.endpoints import concrete_endpoint
 from wsn_common.errors import ConfigError
 from wsn_common.geometry import Grid
 from wsn_common.tiling import TileLayout
 
 log = logging.getLogger("ccd_server")
 
-WATCH_S = 0.5  # how often the tiled CCD checks its workers (and a worker its parent)
+DEFAULT_MAP_DIR = Path("out") / "maps"  # build-map without --out: ignored by git
 
 
 def cmd_build_map(args) -> int:
@@ -44,9 +52,15 @@ def cmd_build_map(args) -> int:
     cfg = load_scenario(args)
     if args.rounds < 1:
         raise ConfigError("--rounds must be >= 1")
-    out = Path(args.out)
+    if args.out is None:
+        out = DEFAULT_MAP_DIR / (re.sub(r"[^A-Za-z0-9_.-]+", "_", cfg.name) + ".npz")
+        out.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        out = Path(args.out)
     if not out.parent.exists():
         raise ConfigError(f"--out: folder {out.parent} does not exist")
+    if args.png and not Path(args.png).parent.exists():
+        raise ConfigError(f"--png: folder {Path(args.png).parent} does not exist")
     step = max(1, args.rounds // 10)
 
     def progress(k: int, n: int) -> None:
@@ -83,16 +97,17 @@ async def _serve(cfg, args) -> int:
     tiles = args.tiles or cfg.ccd.tiles
     layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
     stop = _stop_on_signals()
-    t0 = time.monotonic()
-    from ccd_server.tools.warmup import compile_kernels
-
-    compile_kernels(cfg)  # before going live: a compile mid-service would stall the loop
-    log.info("kernels ready in %.1f s", time.monotonic() - t0)
     if layout is not None:
         listen = [concrete_endpoint(ep) for ep in listen]  # the workers connect to it
+    # open first: a busy port is reported at once, not after the kernels compiled
     bus = Bus.open(cfg.network, listen=listen, connect=connect)
     pool = None
     try:
+        t0 = time.monotonic()
+        from ccd_server.tools.warmup import compile_kernels
+
+        compile_kernels(cfg)  # before going live: a compile mid-service would stall the loop
+        log.info("kernels ready in %.1f s", time.monotonic() - t0)
         if layout is None:
             maps = MapService(cfg, bus, with_baselines=not args.no_baselines)
         else:
@@ -115,7 +130,7 @@ async def _serve(cfg, args) -> int:
         last_report = started
         while not stop.is_set():
             try:
-                await asyncio.wait_for(stop.wait(), timeout=WATCH_S)
+                await asyncio.wait_for(stop.wait(), timeout=cfg.ccd.worker_watch_interval_s)
             except asyncio.TimeoutError:
                 pass
             if pool is not None:
@@ -142,22 +157,9 @@ async def _serve(cfg, args) -> int:
     return 0
 
 
-def concrete_endpoint(ep: str) -> str:
-    """``tcp/127.0.0.1:0`` with a free port filled in (others connect to it); others as given."""
-    m = re.match(r"^(tcp|udp)/(.+):0$", ep)
-    if not m:
-        return ep
-    host = m.group(2).strip("[]")
-    fam = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(fam, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        port = sock.getsockname()[1]
-    return f"{m.group(1)}/{m.group(2)}:{port}"
-
-
 async def _serve_tile(cfg, args) -> int:
     from wsn_common.io.zenoh_bus import Bus
-    from ccd_server.service.map_service import MapService
+    from ccd_server.service.tile_worker import TileWorkerService
     from ccd_server.tools.warmup import compile_kernels
 
     tiles = args.tiles or cfg.ccd.tiles
@@ -166,15 +168,15 @@ async def _serve_tile(cfg, args) -> int:
     tile = TileLayout.of(Grid.from_config(cfg.area), tiles).tile(args.tile)
     listen, connect = network_overrides(cfg, args)
     stop = _stop_on_signals()
-    compile_kernels(cfg)
-    bus = Bus.open(cfg.network, listen=listen, connect=connect)
+    bus = Bus.open(cfg.network, listen=listen, connect=connect)  # first: a bad endpoint fails fast
     try:
-        maps = MapService(cfg, bus, with_baselines=False, tile=tile)
+        compile_kernels(cfg)
+        maps = TileWorkerService(cfg, bus, tile)
         await maps.start()
         log.info("tile worker %s running", tile.id)
         while not stop.is_set():
             try:
-                await asyncio.wait_for(stop.wait(), timeout=WATCH_S)
+                await asyncio.wait_for(stop.wait(), timeout=cfg.ccd.worker_watch_interval_s)
             except asyncio.TimeoutError:
                 if args.parent_pid is not None and os.getppid() != args.parent_pid:
                     log.warning("tile worker %s: the coordinator is gone, stopping", tile.id)
@@ -196,26 +198,27 @@ def cmd_run(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="ccd-server", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    b = sub.add_parser("build-map", help="simulate N rounds offline and write the maps")
-    add_common_options(b)
-    b.add_argument("--rounds", type=int, required=True)
-    b.add_argument("--out", required=True, help="output .npz")
-    b.add_argument("--png", default=None, help="also draw the fuzzy map and the occupancy grid")
+    ap, sub = make_parser("ccd-server", __doc__)
+    b = add_command(sub, "build-map", "simulate N rounds offline and write the maps")
+    add_common_options(b, network=False)
+    b.add_argument("--rounds", type=int, required=True, help="rounds of every sensor to simulate")
+    b.add_argument("--out", default=None, metavar="FILE.npz",
+                   help=f"output .npz (default: {DEFAULT_MAP_DIR}/<scenario name>.npz)")
+    b.add_argument("--png", default=None, metavar="FILE.png",
+                   help="also draw the fuzzy map and the occupancy grid")
     b.set_defaults(func=cmd_build_map)
-    r = sub.add_parser("run", help="run the live CCD service")
+    r = add_command(sub, "run", "run the live CCD service")
     add_common_options(r)
     r.add_argument("--no-nav", action="store_true", help="map only, no robot navigation")
     r.add_argument("--no-baselines", action="store_true", help="skip the log-odds baseline (faster)")
     r.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     r.add_argument("--report-s", type=float, default=10.0, help="status log period, seconds")
     r.add_argument("--tiles", default=None, metavar="COLSxROWS",
-                   help="shard the map over this many worker processes, e.g. 2x1 (ccd.tiles)")
+                   help="shard the map over this many worker processes, e.g. 2x1 (default: ccd.tiles)")
     r.set_defaults(func=cmd_run)
-    w = sub.add_parser("tile-worker", help="one tile of a tiled CCD (run --tiles starts these)")
+    w = add_command(sub, "tile-worker", "one tile of a tiled CCD (run --tiles starts these)")
     add_common_options(w)
-    w.add_argument("--tiles", default=None, metavar="COLSxROWS", help="the layout (ccd.tiles)")
+    w.add_argument("--tiles", default=None, metavar="COLSxROWS", help="the layout (default: ccd.tiles)")
     w.add_argument("--tile", required=True, help="which tile, e.g. r0c1")
     w.add_argument("--parent-pid", type=int, default=None, help="stop when this process is gone")
     w.set_defaults(func=cmd_tile_worker)

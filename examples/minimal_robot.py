@@ -9,6 +9,8 @@ It sends a goal, follows the CCD's waypoint plans at constant speed and publishe
 import argparse
 import json
 import math
+import re
+import sys
 import threading
 import time
 
@@ -26,18 +28,25 @@ ap.add_argument("--duration", type=float, default=60.0, help="give up after this
 ap.add_argument("--speed", type=float, default=0.3, help="m/s")
 ap.add_argument("--stale-s", type=float, default=1.0, help="stop without plan messages this long")
 args = ap.parse_args()
-x, y = (float(v) for v in args.start.split(","))
-gx = args.goal.split(",")
-goal = {"cell": int(gx[0])} if len(gx) == 1 else {"x": float(gx[0]), "y": float(gx[1])}
+try:
+    x, y = (float(v) for v in args.start.split(","))
+    gx = args.goal.split(",")
+    goal = {"cell": int(gx[0])} if len(gx) == 1 else {"x": float(gx[0]), "y": float(gx[1])}
+except ValueError:
+    ap.error(f"--start {args.start!r} / --goal {args.goal!r}: expected x,y (metres) or a cell ID")
 
 conf = zenoh.Config()  # peer, no multicast, gossip on, listen on loopback, connect to the CCD
 conf.insert_json5("mode", '"peer"')
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("scouting/gossip/enabled", "true")
 conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-conf.insert_json5("connect/endpoints", json.dumps(args.connect))
-base = f"{args.prefix}/robots/{args.robot_id}"
-lock = threading.Lock()
+try:
+    conf.insert_json5("connect/endpoints", json.dumps(args.connect))
+    session = zenoh.open(conf)
+except zenoh.ZError as err:  # a malformed endpoint: one line, without Zenoh's Rust source paths
+    print("error:", re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(err)), file=sys.stderr)
+    raise SystemExit(2) from None
+base, lock = f"{args.prefix}/robots/{args.robot_id}", threading.Lock()
 plan = {"id": None, "wps": [], "k": 0, "heard": -math.inf}  # the current plan and its progress
 
 
@@ -56,11 +65,10 @@ def on_path(sample: zenoh.Sample) -> None:  # runs on a Zenoh thread
         plan["heard"] = time.time()  # the same id again is a keep-alive
 
 
-with zenoh.open(conf) as session:
+with session:
     qos = dict(encoding=zenoh.Encoding.APPLICATION_JSON, priority=zenoh.Priority.REAL_TIME,
                congestion_control=zenoh.CongestionControl.BLOCK, express=True)
-    pose_pub = session.declare_publisher(f"{base}/pose", **qos)
-    goal_pub = session.declare_publisher(f"{base}/goal", **qos)
+    pose_pub, goal_pub = (session.declare_publisher(f"{base}/{k}", **qos) for k in ("pose", "goal"))
     session.declare_subscriber(f"{base}/path", on_path)
     t0 = tick = time.time()
     last_goal, theta, arrived = -math.inf, 0.0, False

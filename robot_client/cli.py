@@ -19,9 +19,11 @@ import time
 from pathlib import Path
 
 from wsn_common.io.cli import (
+    add_command,
     add_common_options,
     install_stop_signals,
     load_scenario,
+    make_parser,
     network_overrides,
     run_cli,
 )
@@ -89,17 +91,16 @@ def cmd_run(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="robot-client", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="drive one simulated robot")
+    ap, sub = make_parser("robot-client", __doc__)
+    r = add_command(sub, "run", "drive one simulated robot")
     add_common_options(r)
-    r.add_argument("--robot-id", required=True)
+    r.add_argument("--robot-id", required=True, help="the robot's id in the key space (wsn/robots/ID/...)")
     r.add_argument("--goal", default=None, help="cell ID or x,y metres (default robot.goal_cell)")
     r.add_argument("--start", default=None, help="cell ID or x,y metres (default robot.start_cell)")
     r.add_argument("--local-only", action="store_true", help="ignore the CCD: plan from own sensing")
     r.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
     r.add_argument("--stay", action="store_true", help="keep running after arriving")
-    r.add_argument("--epoch", type=float, default=None, help="UNIX time of scenario t=0")
+    r.add_argument("--epoch", type=float, default=None, help="UNIX time of scenario t=0 (default: now)")
     r.add_argument("--trace", default=None, help="write the run (trajectory, plans) as JSON here")
     r.set_defaults(func=cmd_run)
     return ap

@@ -1,35 +1,36 @@
-"""The robot-client process: drive a simulated robot along the CCD's plans over Zenoh.
+"""The robot-client process: drive a simulated robot along the plans of a navigation source.
 
-A fixed-rate loop (``robot.pose_rate_hz``) steps the kinematics toward the follower's command
-and publishes the pose. Plans arrive on a Zenoh thread and are queued; the loop hands them to
-``PlanFollower``. The goal is re-sent until a first plan arrives, so the start order of CCD and
-robot does not matter. In ``local_only`` mode the robot ignores the CCD and plans with
-``LocalNavigator`` from its own short-range sensing of the simulated world.
+One drive loop at ``robot.pose_rate_hz`` (``RobotClient.run``): each step it takes the plan
+updates of its navigation source and hands them to ``PlanFollower``, steps the kinematics toward
+the follower's command, publishes the pose, records the trajectory and stops on arrival. The
+plans come from the CCD (``CcdNavigation``, the default) or, with ``local_only``, from the
+robot's own short-range sensing of a simulated world (``LocalOnlyNavigation``, the paper's
+baseline). The sources queue what the transport delivers and decode it on the loop's thread.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import queue
 import threading
 import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from wsn_common.io.zenoh_bus import Bus
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError
 from wsn_common.geometry import Grid
-from wsn_common.protocol import Goal, Keys, PathMsg, Pose, WorldCommand
+from wsn_common.io.transport import Publisher, Transport
+from wsn_common.protocol import Goal, Keys, PlanReason, Pose
 
+from robot_client.ccd_navigation import CcdNavigation
 from robot_client.follower import FollowerStatus, PlanFollower
 from robot_client.kinematics import RobotState, step
+from robot_client.local_only import LocalOnlyNavigation
+from robot_client.navigation import ConfirmPlan, NavigationSource, NewPlan, PlanUpdate
 
 log = logging.getLogger("robot_client")
-
-GOAL_RESEND_S = 0.5
 
 
 @dataclass
@@ -50,8 +51,16 @@ class RunResult:
 
 
 class RobotClient:
-    def __init__(self, cfg: ScenarioConfig, bus: Bus, robot_id: str, goal: Goal,
-                 start_xy: tuple[float, float], *, local_only: bool = False, epoch: float | None = None) -> None:
+    """One simulated robot from ``start_xy`` (metres) to ``goal``.
+
+    ``local_only`` picks the navigation source (see the module docstring); ``navigation``
+    replaces it (any ``NavigationSource``). ``epoch`` is the UNIX time of scenario t=0
+    (default: now).
+    """
+
+    def __init__(self, cfg: ScenarioConfig, bus: Transport, robot_id: str, goal: Goal,
+                 start_xy: tuple[float, float], *, local_only: bool = False,
+                 epoch: float | None = None, navigation: NavigationSource | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
         self.keys = Keys(cfg.network.prefix)
@@ -60,94 +69,60 @@ class RobotClient:
         self.grid = Grid.from_config(cfg.area)
         self.state = RobotState.at_rest(*start_xy)
         self.follower = PlanFollower(cfg.robot)
-        self.local_only = local_only
         self.epoch = time.time() if epoch is None else epoch
-        self._plans: queue.SimpleQueue = queue.SimpleQueue()
-        self.result = RunResult(robot_id, "local_only" if local_only else "global")
-        self._local = None
-        self._world = None
-        self._truth = None
+        if navigation is None:
+            navigation = (LocalOnlyNavigation(cfg, bus, robot_id, self._goal_xy(), epoch=self.epoch)
+                          if local_only else CcdNavigation(cfg, bus, robot_id, goal))
+        self.navigation: NavigationSource = navigation
+        self.result = RunResult(robot_id, navigation.mode)
+        self._pose_pub: Publisher | None = None
 
     def _goal_xy(self) -> tuple[float, float]:
         if self.goal.cell is not None:
             return self.grid.cell_center(self.goal.cell)
+        assert self.goal.x is not None and self.goal.y is not None  # Goal: a cell, or x and y
         return (float(self.goal.x), float(self.goal.y))
 
     def start(self) -> None:
-        k = self.keys
-        self._pose_pub = self.bus.publisher(k.robot_pose(self.robot_id), command=True, json_payload=True)
-        if self.local_only:
-            from wsn_common.world import World
+        self._pose_pub = self.bus.publisher(self.keys.robot_pose(self.robot_id), command=True,
+                                            json_payload=True)
+        self.navigation.start()
 
-            from robot_client.local_nav import LocalNavigator
+    # ---- plans ---------------------------------------------------------------------------------
+    def _take(self, update: PlanUpdate, now: float) -> None:
+        match update:
+            case NewPlan(plan_id, waypoints, reason):
+                if self.follower.on_plan(plan_id, waypoints, reason, now):
+                    self._record_plan(now, plan_id, reason, len(waypoints))
+            case ConfirmPlan():
+                if self.follower.plan_id is not None:
+                    self.follower.on_plan(self.follower.plan_id, self.follower.waypoints,
+                                          PlanReason.REFRESH, now)
 
-            self._world = World(self.cfg.world, self.grid)
-            self._local = LocalNavigator(self.cfg, self.grid, self._goal_xy())
-            self.bus.subscribe(k.world_commands, lambda key, p: self._plans.put(("cmd", p)))
-        else:
-            self.bus.subscribe(k.robot_path(self.robot_id), lambda key, p: self._plans.put(("path", p)))
-            self._goal_pub = self.bus.publisher(k.robot_goal(self.robot_id), command=True, json_payload=True)
-
-    # ---- one step ----------------------------------------------------------------------------
-    def _take_messages(self, now: float) -> None:
-        while True:
-            try:
-                kind, payload = self._plans.get_nowait()
-            except queue.Empty:
-                return
-            try:
-                if kind == "path":
-                    msg = PathMsg.from_bytes(payload)
-                    if self.follower.on_plan(msg.plan_id, msg.waypoints, msg.reason, now):
-                        self._record_plan(now, msg.plan_id, msg.reason, len(msg.waypoints))
-                else:
-                    cmd = WorldCommand.from_bytes(payload)
-                    if cmd.op == "add":
-                        self._world.add(cmd.id, cmd.shape)
-                    else:
-                        self._world.remove(cmd.id)
-            except MessageError as err:
-                log.warning("%s: ignored malformed message: %s", self.robot_id, err)
-
-    def _record_plan(self, now: float, plan_id: int, reason: str, n: int) -> None:
+    def _record_plan(self, now: float, plan_id: int, reason: PlanReason, n: int) -> None:
         cell = self.grid.cell_at(*np.clip([self.state.x, self.state.y], 0, [self.grid.width_m, self.grid.height_m]))
-        self.result.plans.append([now - self.result.start_t, plan_id, reason, n,
+        self.result.plans.append([now - self.result.start_t, plan_id, str(reason), n,
                                   round(self.state.x, 4), round(self.state.y, 4), int(cell)])
         log.info("%s: plan %d (%s, %d waypoints) at cell %d", self.robot_id, plan_id, reason, n, cell)
 
-    def _local_step(self, now: float) -> None:
-        w = self._world
-        w.set_robot(self.robot_id, self.state.x, self.state.y, self.cfg.robot.radius_m)
-        events = w.advance(now - self.epoch)
-        if events or self._truth is None:
-            self._truth = w.rasterize()
-        grew = self._local.sense(self.state.x, self.state.y, self._truth)
-        if grew or self.follower.plan_id is None:
-            wps = self._local.replan(self.state.x, self.state.y)
-            pid = (self.follower.plan_id or 0) + 1
-            reason = "local_replan" if wps else "no_path"
-            self.follower.on_plan(pid, wps, reason, now)
-            self._record_plan(now, pid, reason, len(wps))
-        elif self.follower.plan_id is not None:
-            # its own plans never go stale: re-confirm the current one
-            self.follower.on_plan(self.follower.plan_id, self.follower.waypoints, "refresh", now)
-
+    # ---- the drive loop ------------------------------------------------------------------------
     def run(self, stop: threading.Event, *, duration_s: float | None = None,
             stop_on_arrival: bool = True) -> RunResult:
+        if self._pose_pub is None:
+            raise RuntimeError(f"{self.robot_id}: run() before start()")
         dt = 1.0 / self.cfg.robot.pose_rate_hz
         res = self.result
         res.start_t = t0 = time.time()
         next_t = time.monotonic()
-        last_goal = -1e18
         last_cell = None
         while not stop.is_set():
             now = time.time()
-            self._take_messages(now)
-            if self.local_only:
-                self._local_step(now)
-            elif self.follower.plan_id is None and now - last_goal >= GOAL_RESEND_S:
-                self._goal_pub.put(self.goal.to_bytes())
-                last_goal = now
+            for update in self.navigation.plans(now, self.state, self.follower):
+                try:
+                    self._take(update, now)
+                except MessageError as err:  # waypoints that are not a finite (n, 2) array
+                    log.warning("%s: ignored malformed message: %s", self.robot_id, err)
+            self.navigation.after_plans(now, self.follower)
             vx, vy = self.follower.command(self.state, now)
             self.state = step(self.state, (vx, vy), dt, self.cfg.robot)
             x = float(np.clip(self.state.x, 0, self.grid.width_m))
@@ -177,3 +152,6 @@ class RobotClient:
                 next_t = time.monotonic()
         res.distance_m = float(self.follower.distance_travelled)
         return res
+
+
+__all__ = ["RobotClient", "RunResult"]

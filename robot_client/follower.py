@@ -11,7 +11,7 @@ lower id is late and ignored. The same id again is the CCD's periodic re-send: i
 nothing but counts as a sign of life. A plan stays *valid* until ``stale_plan_s`` after the last
 message of the current plan; past that the robot brakes (``stopped_stale``) until the next
 message of the current plan or a newer plan. An empty waypoint list (the CCD sends it with
-reason ``"no_path"``) means stop (``stopped_no_path``).
+reason ``PlanReason.NO_PATH``, :mod:`wsn_common.protocol`) means stop (``stopped_no_path``).
 
 *Where to go.* The follower heads straight for the next waypoint. It advances to the following
 one when within ``waypoint_tolerance_m`` of it, or when the robot has passed it (its projection
@@ -47,10 +47,6 @@ from wsn_common.config import RobotConfig
 from wsn_common.errors import MessageError
 
 from robot_client.kinematics import Odometer, RobotState, stopping_speed
-
-#: ``reason`` of the CCD's plan message when it found no path.
-NO_PATH_REASON = "no_path"
-
 
 class FollowerStatus(StrEnum):
     """What the follower is doing (compares equal to the plain strings)."""
@@ -112,7 +108,7 @@ def corner_speed_caps(points: np.ndarray, config: RobotConfig) -> np.ndarray:
     return caps
 
 
-def resume_index(points: np.ndarray, position: Sequence[float]) -> int:
+def resume_index(points: np.ndarray, position: Sequence[float] | np.ndarray) -> int:
     """Index of the waypoint to head for when joining a path at ``position``.
 
     Parameters
@@ -174,7 +170,8 @@ class PlanFollower:
         waypoints : array-like, shape (n, 2)
             ``[[x, y], ...]``, metres; empty means stop.
         reason : str
-            Why the CCD sent it (``"no_path"`` comes with no waypoints).
+            Why the CCD sent it, a ``wsn_common.protocol.PlanReason`` value
+            (``PlanReason.NO_PATH`` comes with no waypoints); kept, never interpreted.
         stamp_now : float
             Receive time, seconds, the clock of :meth:`command`.
 
@@ -303,5 +300,4 @@ class PlanFollower:
         return self.odometer.distance_m
 
 
-__all__ = ["NO_PATH_REASON", "FollowerStatus", "PlanFollower", "corner_speed_caps",
-           "resume_index"]
+__all__ = ["FollowerStatus", "PlanFollower", "corner_speed_caps", "resume_index"]

@@ -33,6 +33,7 @@ from typing import Sequence
 import numpy as np
 
 from wsn_common.config import RobotConfig
+from wsn_common.errors import ConfigError
 
 #: Below this speed (m/s) the heading is left unchanged: the direction of a ~zero velocity is noise.
 HEADING_MIN_SPEED_MPS = 1e-9
@@ -110,12 +111,12 @@ def step(state: RobotState, target_velocity: Sequence[float], dt: float,
         ``|v_new| <= max_speed_mps`` (when ``|v_old|`` was within the limit).
     """
     if not dt >= 0.0:  # also rejects NaN
-        raise ValueError(f"dt must be >= 0 seconds, got {dt}")
+        raise ConfigError(f"dt must be >= 0 seconds, got {dt}")
     if dt == 0.0:
         return state
     tx, ty = (float(target_velocity[0]), float(target_velocity[1]))
     if not (math.isfinite(tx) and math.isfinite(ty)):
-        raise ValueError(f"target velocity must be finite, got {(tx, ty)}")
+        raise ConfigError(f"target velocity must be finite, got {(tx, ty)}")
     tx, ty = _clip_norm(tx, ty, limits.max_speed_mps)
     dvx, dvy = _clip_norm(tx - state.vx, ty - state.vy, limits.max_accel_mps2 * dt)
     vx, vy = state.vx + dvx, state.vy + dvy
@@ -141,7 +142,7 @@ def braking_distance(speed, accel):
         ``speed**2 / (2 accel)``, metres, same shape as ``speed``.
     """
     if not accel > 0:
-        raise ValueError(f"accel must be > 0 m/s^2, got {accel}")
+        raise ConfigError(f"accel must be > 0 m/s^2, got {accel}")
     return np.square(speed) / (2.0 * accel)
 
 
@@ -168,7 +169,7 @@ def stopping_speed(distance, accel, latency_s=0.0, final_speed=0.0):
         m/s, ``>= 0``; never more than ``sqrt(final_speed**2 + 2 accel distance)``.
     """
     if not accel > 0:
-        raise ValueError(f"accel must be > 0 m/s^2, got {accel}")
+        raise ConfigError(f"accel must be > 0 m/s^2, got {accel}")
     d = np.maximum(distance, 0.0)
     at = accel * max(float(latency_s), 0.0)
     return np.sqrt(at * at + np.square(final_speed) + 2.0 * accel * d) - at

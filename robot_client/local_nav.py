@@ -34,7 +34,8 @@ class LocalNavigator:
         self._ii, self._jj = np.mgrid[0:rows, 0:cols]
         self.lethal = self._lethal()
         self.planner = IncrementalPlanner(self.weight, self.lethal, xy_to_rc(grid, *goal_xy),
-                                          resolution_m=grid.resolution_m)
+                                          resolution_m=grid.resolution_m,
+                                          cost_tolerance=cfg.planner.waypoint_cost_tolerance)
         self.plan: Plan | NoPath | None = None
         self.replans = 0
 
@@ -80,7 +81,7 @@ class LocalNavigator:
         self.replans += 1
         if not isinstance(self.plan, Plan):
             return []
-        wps = [tuple(map(float, p)) for p in rc_to_xy(self.grid, self.plan.waypoints_rc)]
+        wps = [(float(p[0]), float(p[1])) for p in rc_to_xy(self.grid, self.plan.waypoints_rc)]
         wps[0] = (float(x), float(y))
         wps[-1] = self.goal_xy
         return wps

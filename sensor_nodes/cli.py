@@ -17,21 +17,21 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import re
-import signal
-import subprocess
 import sys
 import threading
 import time
 
 from wsn_common.io.cli import (
+    add_command,
     add_common_options,
     install_stop_signals,
     load_scenario,
+    make_parser,
     network_overrides,
     run_cli,
 )
+from wsn_common.io.supervisor import Supervisor
 from wsn_common.config import ScenarioConfig, dump_config
 from wsn_common.errors import ConfigError, MessageError
 from wsn_common.geometry import scenario_sensors
@@ -68,9 +68,12 @@ def _run_one(cfg: ScenarioConfig, args) -> int:
 
 
 def _spawn_children(cfg: ScenarioConfig, args) -> int:
+    """Run the K shares as child processes until all exit or we are stopped; the exit status
+    is the worst child's."""
+    network_overrides(cfg, args)  # a malformed endpoint fails here, not once in every child
     epoch = args.epoch if args.epoch is not None else time.time()
-    resolved = dump_config(cfg)
-    procs = []
+    resolved = dump_config(cfg).encode()
+    children = Supervisor(stop_grace_s=cfg.ccd.worker_stop_grace_s, kind="node process")
     for i in range(args.nodes):
         cmd = [sys.executable, "-m", "sensor_nodes.cli", "run", "--config-json", "-",
                "--nodes", str(args.nodes), "--node-index", str(i), "--epoch", repr(epoch),
@@ -82,36 +85,20 @@ def _spawn_children(cfg: ScenarioConfig, args) -> int:
                 cmd += [flag, str(value)]
         for ep in args.connect or []:
             cmd += ["--connect", ep]
-        p = subprocess.Popen(cmd, stdin=subprocess.PIPE, env=os.environ.copy())
-        p.stdin.write(resolved.encode())
-        p.stdin.close()
-        procs.append(p)
-    log.info("started %d node processes: %s", len(procs), ", ".join(str(p.pid) for p in procs))
+        children.start(f"node{i}", cmd, stdin_payload=resolved)
+    log.info("started %d node processes: %s", args.nodes, ", ".join(str(p) for p in children.pids().values()))
     stop = threading.Event()
     install_stop_signals(stop)
     rc = 0
-    reported: set[int] = set()
     while not stop.is_set():
-        codes = [p.poll() for p in procs]
-        for i, c in enumerate(codes):
-            if c not in (None, 0) and i not in reported:
-                log.warning("node process %d (node%d) exited with status %d", procs[i].pid, i, c)
-                reported.add(i)
-        if all(c is not None for c in codes):
-            rc = max(abs(c) for c in codes)
+        for ev in children.check():
+            if ev.returncode != 0:
+                log.warning("node process %d (%s) exited with status %d", ev.pid, ev.name, ev.returncode)
+        if children.all_exited():
+            rc = max(abs(children.returncode(name) or 0) for name in children.pids())
             break
         stop.wait(0.2)
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    deadline = time.time() + 5
-    for p in procs:
-        try:
-            p.wait(max(0.1, deadline - time.time()))
-        except subprocess.TimeoutExpired:
-            log.warning("node process %d did not stop, killing it", p.pid)
-            p.kill()
-            p.wait()
+    children.stop()
     return rc
 
 
@@ -162,6 +149,7 @@ def _shape_from_args(args) -> dict:
 
 
 def _query_states(bus, keys: Keys, timeout_s: float) -> list[WorldState]:
+    """Every node's world state (``timeout_s``: how long this one query waits)."""
     states = []
     for _key, payload in bus.get(keys.world_state_all, timeout_s=timeout_s):
         try:
@@ -171,9 +159,9 @@ def _query_states(bus, keys: Keys, timeout_s: float) -> list[WorldState]:
     return states
 
 
-def _expected_nodes(bus, keys: Keys) -> int | None:
+def _expected_nodes(bus, keys: Keys, timeout_s: float) -> int | None:
     """How many nodes the CCD sees alive (None when no CCD answers)."""
-    for _key, payload in bus.get(keys.ccd_status, timeout_s=1.0):
+    for _key, payload in bus.get(keys.ccd_status, timeout_s=timeout_s):
         try:
             return CcdStatus.from_bytes(payload).nodes_alive
         except MessageError:
@@ -181,7 +169,12 @@ def _expected_nodes(bus, keys: Keys) -> int | None:
     return None
 
 
-def _wait_for_nodes(bus, keys: Keys, deadline: float) -> list[WorldState]:
+def _query_timeout_s(cfg: ScenarioConfig, deadline: float) -> float:
+    """One query's wait: ``network.query_timeout_s``, but never past the command's deadline."""
+    return max(0.1, min(cfg.network.query_timeout_s, deadline - time.time()))
+
+
+def _wait_for_nodes(bus, keys: Keys, cfg: ScenarioConfig, deadline: float) -> list[WorldState]:
     """World states of every node: as many as the CCD sees alive, or (no CCD) as many as two
     queries in a row agree on. Gossip needs a moment to link this session to every node, and
     a command published before that would miss the nodes not linked yet."""
@@ -190,8 +183,8 @@ def _wait_for_nodes(bus, keys: Keys, deadline: float) -> list[WorldState]:
     previous = -1
     while time.time() < deadline:
         if expected is None:
-            expected = _expected_nodes(bus, keys)
-        states = _query_states(bus, keys, timeout_s=1.0)
+            expected = _expected_nodes(bus, keys, _query_timeout_s(cfg, deadline))
+        states = _query_states(bus, keys, _query_timeout_s(cfg, deadline))
         n = len(states)
         if n and (n >= expected if expected else n == previous):
             return states
@@ -217,7 +210,7 @@ def cmd_world(args) -> int:
     listen, connect = network_overrides(cfg, args)
     with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
         deadline = time.time() + args.timeout
-        states = _wait_for_nodes(bus, keys, deadline)
+        states = _wait_for_nodes(bus, keys, cfg, deadline)
         if not states:
             print(f"error: no sensor node answered within {args.timeout} s", file=sys.stderr)
             return 1
@@ -229,7 +222,7 @@ def cmd_world(args) -> int:
         bus.put(keys.world_commands, cmd.to_bytes(), command=True)
         n_nodes = len(states)
         while time.time() < deadline:  # confirm every node applied it
-            states = _query_states(bus, keys, timeout_s=1.0)
+            states = _query_states(bus, keys, _query_timeout_s(cfg, deadline))
             have = [any(o.get("id") == cmd.id for o in st.obstacles) for st in states]
             done = sum(have) if cmd.op == "add" else sum(not h for h in have)
             if done >= n_nodes:
@@ -245,14 +238,13 @@ def cmd_world(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="sensor-nodes", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-    run = sub.add_parser("run", help="start sensor-node processes")
+    ap, sub = make_parser("sensor-nodes", __doc__)
+    run = add_command(sub, "run", "start sensor-node processes")
     add_common_options(run)
     run.add_argument("--nodes", type=int, default=None, help="number of node processes (default: nodes.count)")
     run.add_argument("--node-index", type=int, default=None, help="run only this share, in this process")
     run.add_argument("--node-id", default=None, help="node id (default node<index>)")
-    run.add_argument("--rate", type=float, default=None, help="rounds per second (0 = as fast as possible)")
+    run.add_argument("--rate", type=float, default=None, help="rounds per second, 0 = as fast as possible (default: nodes.rate_hz)")
     run.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     run.add_argument("--rounds", type=int, default=None, help="stop after this many rounds")
     run.add_argument("--batch-size", type=int, default=None, help="readings per sample (default: one round)")
@@ -260,14 +252,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--linger", type=float, default=0.2, help="seconds to wait before closing")
     run.set_defaults(func=cmd_run)
 
-    world = sub.add_parser("world", help="add, remove or list obstacles of the simulated world")
-    wsub = world.add_subparsers(dest="action", required=True)
-    for action in ("add", "remove", "list"):
-        p = wsub.add_parser(action)
+    world = add_command(sub, "world", "add, remove or list obstacles of the simulated world")
+    wsub = world.add_subparsers(dest="action", required=True, metavar="ACTION", title="actions")
+    for action, what in (("add", "add an obstacle on every node"), ("remove", "remove an obstacle"),
+                         ("list", "print every node's obstacles")):
+        p = add_command(wsub, action, what)
         add_common_options(p, config_required=False)
         p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the nodes")
         if action != "list":
-            p.add_argument("id")
+            p.add_argument("id", help="the obstacle's id")
         if action == "add":
             p.add_argument("--rect", help="x0,y0,x1,y1 (metres)")
             p.add_argument("--circle", help="x,y,radius (metres)")

@@ -1,10 +1,11 @@
 """One sensor-node process: simulate a share of the sensors and publish their readings.
 
 The node is a thin I/O shell around the pure simulation (``world.World`` and
-``sonar.SonarSimulator``): a fixed-rate loop advances the world to the scenario time, reads all
-hosted sensors in one vectorised call and publishes them as one binary batch (or several, with
-``batch_size``). Zenoh callbacks (world commands, robot poses) only queue work; the loop applies
-it, so the world is touched by one thread.
+``sonar.SonarSimulator``) and the pure routing (``sensor_nodes.routing``): a fixed-rate loop
+advances the world to the scenario time, reads all hosted sensors in one vectorised call and
+publishes them as binary batches on the keys the CCD's tiling asks for. Transport callbacks
+(world commands, robot poses, tiling announcements) only queue a typed inbox item; the loop
+applies them, so the world and the routing are touched by one thread.
 
 Order at start-up matters for late joiners: queryables first (the node's sensor announcement
 and world state), then the liveliness token, so a CCD that sees the token can always query.
@@ -16,15 +17,16 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
 
-from wsn_common.io.zenoh_bus import Bus
-from ccd_server.mapping.cones import ConeFootprints
+from wsn_common.cone_footprints import ConeFootprints
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import WsnError
 from wsn_common.geometry import Grid, SensorArray, scenario_sensors
+from wsn_common.io.transport import Publisher, Transport
 from wsn_common.protocol import (
     Keys,
     Pose,
@@ -34,26 +36,51 @@ from wsn_common.protocol import (
     WorldCommand,
     WorldEvent,
     WorldState,
-    encode_readings,
 )
-from wsn_common.tiling import TileLayout, TileRouting
-
-from sensor_nodes.sonar import SonarSimulator
 from wsn_common.world import World
+
+from sensor_nodes.routing import (
+    UNTILED,
+    Batch,
+    RouteStatus,
+    Routing,
+    TilingFollower,
+    batches,
+    node_id_for,
+    node_share,
+)
+from sensor_nodes.sonar import SonarSimulator
 
 log = logging.getLogger("sensor_nodes.node")
 
-
-def node_share(n_sensors: int, n_nodes: int, node_index: int) -> np.ndarray:
-    """Positions of the sensors node ``node_index`` of ``n_nodes`` hosts (contiguous blocks)."""
-    if not 0 <= node_index < n_nodes:
-        raise ValueError(f"node index {node_index} is not in 0..{n_nodes - 1}")
-    bounds = np.linspace(0, n_sensors, n_nodes + 1).round().astype(int)
-    return np.arange(bounds[node_index], bounds[node_index + 1])
+__all__ = ["NodeCounters", "RobotPoseReceived", "SensorNode", "TilingReceived",
+           "WorldCommandReceived", "node_id_for", "node_share"]
 
 
-def node_id_for(index: int) -> str:
-    return f"node{index}"
+# ---- inbox items (transport thread -> the node's loop), still undecoded -----------------------
+@dataclass(frozen=True)
+class TilingReceived:
+    """A ``protocol.Tiling`` from the CCD (published or answered to our query)."""
+
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class WorldCommandReceived:
+    """A ``protocol.WorldCommand`` (add or remove an obstacle)."""
+
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class RobotPoseReceived:
+    """A robot's ``protocol.Pose``; ``key`` names the robot."""
+
+    key: str
+    payload: bytes
+
+
+InboxItem = TilingReceived | WorldCommandReceived | RobotPoseReceived
 
 
 @dataclass
@@ -63,7 +90,7 @@ class NodeCounters:
     readings_dropped_sim: int = 0  # simulated dropouts (never sent, by design)
     batches_sent: int = 0
     commands_applied: int = 0
-    commands_malformed: int = 0
+    commands_malformed: int = 0  # malformed commands, poses or tilings from peers
 
 
 class SensorNode:
@@ -74,7 +101,7 @@ class SensorNode:
         cfg: ScenarioConfig,
         node_id: str,
         share: np.ndarray,
-        bus: Bus,
+        bus: Transport,
         *,
         epoch: float,
         seed: int | None = None,
@@ -86,24 +113,23 @@ class SensorNode:
         self.bus = bus
         self.epoch = epoch
         self.grid = Grid.from_config(cfg.area)
-        all_sensors = scenario_sensors(cfg)
         self.share = np.asarray(share, dtype=np.int64)
-        self.sensors: SensorArray = all_sensors.subset(self.share)
+        self.sensors: SensorArray = scenario_sensors(cfg).subset(self.share)
         self.world = World(cfg.world, self.grid)
         self.sonar = SonarSimulator(self.sensors, cfg.sensor_model,
                                     cfg.world.seed if seed is None else seed)
         self.seq = np.zeros(len(self.sensors), dtype=np.int64)
         self.batch_size = batch_size or max(len(self.sensors), 1)
         self.counters = NodeCounters()
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
-        self._world_lock = threading.Lock()
-        self._publisher = None
-        self._events_pub = None
-        # the CCD's routing (protocol.Tiling): None = one process, else per tile
-        # (tile id, which hosted sensors reach it (bool per sensor), publisher)
-        self._routes: list[tuple[str, np.ndarray, object]] | None = None
-        self._footprints = None
-        self._tiling: dict | None = None  # the last routing applied (its stamp aside)
+        self._inbox: queue.SimpleQueue[InboxItem] = queue.SimpleQueue()
+        self._world_lock = threading.Lock()  # the world-state queryable reads from a transport thread
+        self._tiling = TilingFollower(self.keys, node_id, self.grid.shape, self._cone_bbox)
+        self._publisher: Publisher | None = None  # the untiled key's
+        self._tile_publishers: dict[str, Publisher] = {}  # tile keys', declared as tilings come
+        self._events_pub: Publisher | None = None
+
+    def _cone_bbox(self) -> np.ndarray:
+        return ConeFootprints.of(self.grid, self.sensors, self.cfg.sensor_model, count_cover=False).bbox
 
     # ---- wiring -----------------------------------------------------------------------------
     def announcement(self) -> SensorAnnouncement:
@@ -121,9 +147,9 @@ class SensorNode:
         k = self.keys
         self.bus.queryable(k.sensors(self.node_id), lambda key, params: (self.announcement().to_bytes(), True))
         self.bus.queryable(k.world_state(self.node_id), self._world_state_reply)
-        self.bus.subscribe(k.world_commands, lambda key, payload: self._inbox.put(("cmd", payload)))
-        self.bus.subscribe(k.robot_pose_all, lambda key, payload: self._inbox.put(("pose", key, payload)))
-        self.bus.subscribe(k.ccd_tiling, lambda key, payload: self._inbox.put(("tiling", payload)))
+        self.bus.subscribe(k.world_commands, lambda key, payload: self._inbox.put(WorldCommandReceived(payload)))
+        self.bus.subscribe(k.robot_pose_all, lambda key, payload: self._inbox.put(RobotPoseReceived(key, payload)))
+        self.bus.subscribe(k.ccd_tiling, lambda key, payload: self._inbox.put(TilingReceived(payload)))
         self._publisher = self.bus.publisher(k.readings(self.node_id))
         self._events_pub = self.bus.publisher(k.world_events(self.node_id), json_payload=True, command=True)
         self.bus.put(k.sensors(self.node_id), self.announcement().to_bytes())
@@ -132,41 +158,10 @@ class SensorNode:
                  k.readings(self.node_id))
         # a CCD already up says how it wants the readings routed (a later one announces it);
         # asked before the first round so that no batch goes out on a key nobody reads
-        self._ask_tiling()
+        for _key, payload in self.bus.get(k.ccd_tiling, self.cfg.network.query_timeout_s)[:1]:
+            self._inbox.put(TilingReceived(payload))
 
-    def _ask_tiling(self) -> None:
-        for _key, payload in self.bus.get(self.keys.ccd_tiling, 2.0)[:1]:
-            self._inbox.put(("tiling", payload))
-
-    def _set_tiling(self, msg: Tiling) -> None:
-        """Route readings as the CCD asks: every sensor to each tile its cone reaches."""
-        wanted = msg.model_dump(exclude={"stamp"})
-        if wanted == self._tiling:
-            return  # the CCD repeats its announcement
-        self._tiling = wanted
-        if list(msg.raster_shape) != list(self.grid.shape):
-            log.error("%s: the CCD's raster is %s but this node's scenario has %s: readings keep "
-                      "their untiled key (is the CCD running another scenario?)", self.node_id,
-                      msg.raster_shape, list(self.grid.shape))
-            self._routes = None
-            return
-        if not msg.tiles:
-            if self._routes is not None:
-                log.info("%s: the CCD is one process: publishing on %s", self.node_id,
-                         self.keys.readings(self.node_id))
-            self._routes = None
-            return
-        layout = TileLayout.from_message(msg.spec, [(t.id, t.region) for t in msg.tiles])
-        if self._footprints is None:
-            self._footprints = ConeFootprints.of(self.grid, self.sensors, self.cfg.sensor_model,
-                                                 count_cover=False)
-        routing = TileRouting(layout, self._footprints.bbox)
-        self._routes = [(t.id, routing.member[:, k].copy(), self.bus.publisher(self.keys.tile_readings(t.id, self.node_id)))
-                        for k, t in enumerate(layout.tiles)]
-        log.info("%s: the CCD runs %s tiles: publishing per tile (%.2f deliveries per sensor)",
-                 self.node_id, layout.spec, routing.duplication)
-
-    def _world_state_reply(self, key: str, params: str):
+    def _world_state_reply(self, key: str, params: str) -> tuple[bytes, bool]:
         with self._world_lock:
             obstacles = self.world.snapshot()
         state = WorldState(node_id=self.node_id, scenario_t=self.scenario_time(), obstacles=obstacles)
@@ -175,47 +170,87 @@ class SensorNode:
     def scenario_time(self, now: float | None = None) -> float:
         return (time.time() if now is None else now) - self.epoch
 
-    # ---- the loop ------------------------------------------------------------------------------
-    def _apply_inbox(self) -> None:
-        """Apply queued world commands and robot poses (events surface in ``world.advance``)."""
+    # ---- routing ------------------------------------------------------------------------------
+    @property
+    def routing(self) -> Routing:
+        """The current routes (read-only): where the next round's readings go."""
+        return self._tiling.routing
+
+    def follow_tiling(self, msg: Tiling) -> None:
+        """Route readings as the CCD's announcement asks (call on the loop's thread)."""
+        was_tiled = self.routing.tiled
+        routing = self._tiling.follow(msg)
+        if routing is None:
+            return  # the CCD repeats its announcement
+        if routing.status == RouteStatus.RASTER_MISMATCH:
+            log.error("%s: %s", self.node_id, routing.reason)
+        elif routing.status == RouteStatus.UNTILED:
+            if was_tiled:
+                log.info("%s: the CCD is one process: publishing on %s", self.node_id,
+                         self.keys.readings(self.node_id))
+        else:
+            for route in routing.routes:
+                self._tile_publisher(route.key)
+            log.info("%s: the CCD runs %s tiles: publishing per tile (%.2f deliveries per sensor)",
+                     self.node_id, routing.spec, routing.duplication)
+
+    def _tile_publisher(self, key: str) -> Publisher:
+        if key not in self._tile_publishers:
+            self._tile_publishers[key] = self.bus.publisher(key)
+        return self._tile_publishers[key]
+
+    def batches(self, ids: np.ndarray, seqs: np.ndarray, stamps: np.ndarray, ranges: np.ndarray,
+                sent: np.ndarray) -> Iterator[Batch]:
+        """One round's encoded batches under the current routing (``routing.batches``)."""
+        return batches(self.routing, ids, seqs, stamps, ranges, sent, self.batch_size)
+
+    # ---- the inbox ----------------------------------------------------------------------------
+    def apply_inbox(self) -> None:
+        """Apply queued tilings, world commands and robot poses (each tick does this first)."""
         while True:
             try:
                 item = self._inbox.get_nowait()
             except queue.Empty:
                 return
             try:
-                if item[0] == "tiling":
-                    self._set_tiling(Tiling.from_bytes(item[1]))
-                elif item[0] == "cmd":
-                    cmd = WorldCommand.from_bytes(item[1])
-                    with self._world_lock:
-                        if cmd.op == "add":
-                            self.world.add(cmd.id, cmd.shape)
-                        elif not self.world.remove(cmd.id):
-                            log.warning("%s: remove of unknown obstacle %r ignored", self.node_id, cmd.id)
-                    self.counters.commands_applied += 1
-                else:
-                    _, key, payload = item
-                    pose = Pose.from_bytes(payload)
-                    rid = self.keys.robot_of(key)
-                    with self._world_lock:
-                        self.world.set_robot(rid, pose.x, pose.y, self.cfg.robot.radius_m)
+                self._apply(item)
             except (WsnError, ValueError) as err:  # a bad command, pose or tiling from a peer
                 self.counters.commands_malformed += 1
                 log.warning("%s: ignored malformed message: %s", self.node_id, err)
 
+    def _apply(self, item: InboxItem) -> None:
+        match item:
+            case TilingReceived(payload):
+                self.follow_tiling(Tiling.from_bytes(payload))
+            case WorldCommandReceived(payload):
+                self._apply_world_command(WorldCommand.from_bytes(payload))
+            case RobotPoseReceived(key, payload):
+                pose = Pose.from_bytes(payload)
+                robot_id = self.keys.robot_of(key)
+                with self._world_lock:
+                    self.world.set_robot(robot_id, pose.x, pose.y, self.cfg.robot.radius_m)
+
+    def _apply_world_command(self, cmd: WorldCommand) -> None:
+        with self._world_lock:
+            if cmd.op == "add":
+                self.world.add(cmd.id, cmd.shape)
+            elif not self.world.remove(cmd.id):
+                log.warning("%s: remove of unknown obstacle %r ignored", self.node_id, cmd.id)
+        self.counters.commands_applied += 1
+
+    # ---- the loop ------------------------------------------------------------------------------
     def tick(self, now: float | None = None) -> int:
-        """One round: apply queued commands, advance the world, publish all hosted readings."""
+        """One round: apply queued messages, advance the world, publish all hosted readings."""
         now = time.time() if now is None else now
         t = self.scenario_time(now)
-        self._apply_inbox()
+        self.apply_inbox()
         with self._world_lock:
             events = self.world.advance(t)
             geometry = self.world.geometry()
         for ev in events:
             msg = WorldEvent(node_id=self.node_id, obstacle_id=ev.obstacle_id, op=ev.op,
                              scenario_t=float(ev.t), stamp=now)
-            self._events_pub.put(msg.to_bytes())
+            self._put(self._events_pub, msg.to_bytes())
             log.info("%s: t=%.2fs obstacle %s %s", self.node_id, t, ev.obstacle_id, ev.op)
         readings = self.sonar.read(geometry)
         sent = np.flatnonzero(readings.sent)
@@ -225,26 +260,18 @@ class SensorNode:
         self.seq[sent] += 1
         ranges = readings.ranges[sent]
         stamps = np.full(sent.size, now)
-        for _route, pub, payload, _n in self.batches(ids, seqs, stamps, ranges, sent):
-            pub.put(payload)
+        for batch in self.batches(ids, seqs, stamps, ranges, sent):
+            pub = self._publisher if batch.route == UNTILED else self._tile_publisher(batch.key)
+            self._put(pub, batch.payload)
             self.counters.batches_sent += 1
         self.counters.readings_sent += int(sent.size)
         self.counters.rounds += 1
         return int(sent.size)
 
-    def batches(self, ids, seqs, stamps, ranges, sent):
-        """The encoded batches of one round as the CCD wants them routed: ``(route, publisher,
-        payload, readings)`` with route ``"untiled"`` or a tile id, at most ``batch_size``
-        readings each. ``ids``.. ``ranges`` are the round's readings, ``sent`` their positions
-        among the hosted sensors."""
-        routes = [("untiled", None, self._publisher)] if self._routes is None else self._routes
-        for route, member, pub in routes:
-            sel = slice(None) if member is None else member[sent]
-            r_ids, r_seqs, r_stamps, r_ranges = ids[sel], seqs[sel], stamps[sel], ranges[sel]
-            for start in range(0, r_ids.size, self.batch_size):
-                sl = slice(start, start + self.batch_size)
-                yield (route, pub, encode_readings(r_ids[sl], r_seqs[sl], r_stamps[sl], r_ranges[sl]),
-                       int(r_ids[sl].size))
+    def _put(self, pub: Publisher | None, payload: bytes) -> None:
+        if pub is None:
+            raise RuntimeError(f"{self.node_id}: tick() before start()")
+        pub.put(payload)
 
     def run(self, stop: threading.Event, *, rate_hz: float | None = None,
             duration_s: float | None = None, max_rounds: int | None = None) -> NodeCounters:

@@ -1,26 +1,57 @@
-"""Shared fixtures: isolated Zenoh sessions on loopback, free ports, bounded waits."""
+"""Shared fixtures: isolated Zenoh sessions on loopback, free ports, bounded waits, and a
+check that the test run writes nothing that git tracks (run outputs belong in ``out/``)."""
 
 from __future__ import annotations
 
 import asyncio
-import socket
+import shutil
+import subprocess
 import time
+from pathlib import Path
 
 import pytest
 
 from wsn_common.config import NetworkConfig
+from wsn_common.io.endpoints import free_endpoint, free_port
+
+ROOT = Path(__file__).resolve().parent.parent
+# what a run may never touch: the published results (and it may drop no file in the root)
+PUBLISHED = ("docs/figures/", "benchmarks/results.json")
+
+__all__ = ["free_endpoint", "free_port", "published_state", "wait_for", "wait_for_sync"]
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def published_state() -> list[str] | None:
+    """``git status --porcelain`` lines for the published results and for new files in the
+    repository root (None outside a git work tree). Source edits are not its business."""
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        return None
+    proc = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=60)
+    if proc.returncode != 0:
+        return None
+    lines = []
+    for line in proc.stdout.splitlines():
+        path = line[3:].strip('"')
+        if path.startswith(PUBLISHED) or (line.startswith("??") and "/" not in path):
+            lines.append(line)
+    return sorted(lines)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _the_test_run_writes_nothing_tracked():
+    before = published_state()
+    yield
+    after = published_state()
+    if before is not None and after is not None and after != before:
+        new = sorted(set(after) - set(before))
+        pytest.fail(f"the test run changed published or root files (outputs belong in out/): {new}")
 
 
 @pytest.fixture
 def endpoint() -> str:
     """A fresh loopback endpoint for one test's hub (the CCD listens, others connect)."""
-    return f"tcp/127.0.0.1:{free_port()}"
+    return free_endpoint()
 
 
 @pytest.fixture

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from wsn_common.errors import ConfigError
 
 from ccd_server.mapping.baselines import OCCUPIED, LogOddsGrid, binary_occupancy, binary_occupancy_cells, logit
 from ccd_server.mapping.cones import ConeTable
@@ -64,7 +65,7 @@ def test_accumulates_and_clamps():
     np.testing.assert_allclose(g.logodds[(rho > 0.15) & (rho < 0.25)], 2 * logit(0.7))
     g.apply(np.zeros(50, int), np.full(50, 0.2))
     assert g.logodds.max() == pytest.approx(3.0) and g.logodds.min() == pytest.approx(-3.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         g.apply([1], [0.2])
 
 

@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 import pytest
+from wsn_common.errors import ConfigError
 
 from wsn_common.geometry import SensorArray
 from wsn_common.cone_geometry import WorldGeometry, first_hit_circles, first_hit_distance
@@ -144,7 +145,7 @@ def test_wide_and_full_cones():
 
 def test_empty_geometry_and_bad_offsets():
     assert hit(sensors([0.0, 1.0], 0.0, 0.0))[0] == math.inf
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         WorldGeometry(np.zeros((2, 4)), np.array([0, 3]), np.zeros((0, 3)))
 
 

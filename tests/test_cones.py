@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ccd_server.mapping.cones import ANGLE_TOLERANCE_RAD, ConeTable
+from ccd_server.mapping.cones import ConeTable
+from wsn_common.cone_footprints import ANGLE_TOLERANCE_RAD
 from wsn_common.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
 from ccd_server.mapping.fuzzy_model import angular_modulation, f_radial
 from wsn_common.geometry import Grid, build_sensor_array

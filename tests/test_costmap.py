@@ -10,7 +10,8 @@ import pytest
 
 from wsn_common.config import PlannerConfig
 from ccd_server.planning.costmap import CostField, raster_position
-from wsn_common.discs import dilate_disc, disc_half_widths
+from wsn_common.discs import dilate_disc, disc_half_widths, disc_offsets
+from wsn_common.errors import ConfigError, PlanningError
 from wsn_common.geometry import Grid
 from wsn_common.regions import DirtyRegion
 
@@ -40,6 +41,17 @@ def test_disc_half_widths():
     assert disc_half_widths(0.4).tolist() == [0]
     # radius 3.2 points (0.08 m robot on a 0.025 m raster)
     assert disc_half_widths(3.2).tolist() == [1, 2, 3, 3, 3, 2, 1]
+
+
+@pytest.mark.parametrize("radius_pts", [0.0, 0.5, 1.0, 2.2, 3.0, 0.075 / 0.025 - 1.0, 4.7])
+def test_disc_offsets_are_the_dilation_of_one_point(radius_pts):
+    offs = disc_offsets(radius_pts)
+    k = int(np.abs(offs).max()) if offs.size else 0
+    one = np.zeros((2 * k + 3, 2 * k + 3), dtype=bool)
+    one[k + 1, k + 1] = True
+    expected = np.argwhere(dilate_disc(one, radius_pts)) - (k + 1)
+    np.testing.assert_array_equal(offs, expected)  # both sorted by row, then column
+    assert (np.hypot(offs[:, 0], offs[:, 1]) <= radius_pts + 1e-9).all()
 
 
 def test_dilate_disc_single_point_and_outside():
@@ -220,8 +232,14 @@ def test_views_are_read_only_and_shapes_checked():
         f.lethal[0, 0] = False
     with pytest.raises(ValueError):
         f.weight[0, 0] = 1.0
-    with pytest.raises(ValueError):
+    with pytest.raises(PlanningError):
         f.update(np.ones((4, 5)), np.ones((4, 5)), None)
+    with pytest.raises(PlanningError):
+        f.set_lethal_discs([(1.0, 1.0)], [0.1, 0.2])
+    with pytest.raises(ConfigError):
+        CostField((4, 4), 0.0, CFG, 0.1)
+    with pytest.raises(ConfigError):
+        CostField((4, 4), 0.1, CFG, -0.1)
 
 
 def test_raster_position_matches_grid_convention():

@@ -18,7 +18,7 @@ import zenoh
 from wsn_common.geometry import Grid
 from wsn_common.config import load_config
 
-from conftest import free_port, wait_for_sync
+from conftest import free_endpoint, published_state, wait_for_sync
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.e2e
@@ -66,7 +66,7 @@ def test_cli_processes_keep_a_live_map_and_world_commands_reach_it(tmp_path):
     config = str(ROOT / "configs" / "paper_static.toml")
     cfg = load_config(config)
     grid = Grid.from_config(cfg.area)
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = free_endpoint()
     procs = [start(["ccd_server.cli", "run", "--config", config, "--listen", ep, "--no-nav"], tmp_path / "ccd.log"),
              start(["sensor_nodes.cli", "run", "--config", config, "--nodes", "2", "--connect", ep], tmp_path / "nodes.log")]
     session = plain_session(ep)
@@ -124,7 +124,7 @@ def test_tiled_ccd_cli_stitches_across_the_border_and_restarts_a_killed_worker(t
     config = str(ROOT / "configs" / "paper_static.toml")
     cfg = load_config(config)
     grid = Grid.from_config(cfg.area)
-    ep = f"tcp/127.0.0.1:{free_port()}"
+    ep = free_endpoint()
     procs = [start(["ccd_server.cli", "run", "--config", config, "--listen", ep, "--no-nav", "--tiles", "2x1"],
                    tmp_path / "ccd.log"),
              start(["sensor_nodes.cli", "run", "--config", config, "--nodes", "2", "--connect", ep], tmp_path / "nodes.log")]
@@ -199,14 +199,21 @@ def test_paper_dynamic_demo_global_reroutes_early_local_only_backtracks(tmp_path
     assert (out / "paper_dynamic.png").stat().st_size > 10_000
 
 
-def test_paper_dynamic_demo_on_a_ccd_sharded_into_four_tiles(tmp_path):
+def test_paper_dynamic_demo_on_a_ccd_sharded_into_four_tiles():
     """The headline demonstration with the map cut across the pocket's wall (tile borders at
-    y = 1.25, 2.5 and 3.75 m): the stitched map reroutes the robot as early as one process."""
-    out = tmp_path / "out"
+    y = 1.25, 2.5 and 3.75 m): the stitched map reroutes the robot as early as one process.
+    Run as a user would, with the default output folder: it lands in the ignored out/ and
+    leaves the published figures (and the repository root) as they were."""
+    out = ROOT / "out" / "demo_tiles_1x4"
+    comparison = out / "paper_dynamic_comparison.json"
+    comparison.unlink(missing_ok=True)
+    before = published_state()
     run = subprocess.run([sys.executable, "-m", "ccd_server.tools.demo", "--config", "configs/paper_dynamic.toml",
-                          "--modes", "global", "--tiles", "1x4", "--out", str(out)], cwd=ROOT,
+                          "--modes", "global", "--tiles", "1x4"], cwd=ROOT,
                          capture_output=True, text=True, timeout=240)
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert published_state() == before, "the demo wrote published or root files"
+    assert comparison.exists() and (out / "paper_dynamic.png").exists()
     g = json.loads((out / "paper_dynamic_comparison.json").read_text())["table"][0]
     grid = Grid.from_config(load_config(ROOT / "configs" / "paper_dynamic.toml").area)
     assert g["arrived"] and g["reached_goal_cell"] and not g["entered_obstacle"]

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from wsn_common.errors import ConfigError
 
 from ccd_server.mapping.cones import ConeTable
 from wsn_common.config import AggregationConfig, AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
@@ -104,7 +105,7 @@ def test_merging_maps_sharing_a_sensor_is_refused():
     a, b = make(), make()
     a.apply([3], [0.2], [0.0])
     b.apply([3], [0.2], [0.0])
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         a.merge_from(b)
 
 
@@ -222,9 +223,9 @@ def test_dirty_region_bounds_every_change_and_sets_crop():
 
 def test_bad_input_is_refused():
     m = make()
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         m.apply([len(SENSORS)], [0.1], [0.0])
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         m.apply([1, 2], [0.1], [0.0, 0.0])
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         m.forget([-1])

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from wsn_common.errors import ConfigError
 
 from wsn_common.config import SensorModelConfig
 from ccd_server.mapping.fuzzy_model import (
@@ -126,7 +127,7 @@ class TestUnions:
         assert from_transformed(t, "algebraic_sum") == pytest.approx(1 - 0.8 * 0.5)
 
     def test_unknown_union(self):
-        with pytest.raises(ValueError):
+        with pytest.raises(ConfigError):
             to_transformed(0.1, "min")
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wsn_common.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement, config_from_dict
-from wsn_common.errors import ConfigError
+from wsn_common.errors import ConfigError, PlanningError
 from wsn_common.geometry import Grid, SensorArray, build_sensor_array, scenario_sensors
 
 PAPER = Grid.from_config(AreaConfig())  # 5 m x 5 m, 20 x 20 cells of 0.25 m, 200 x 200 points
@@ -46,7 +46,7 @@ def test_cell_row_col_round_trip_vectorised():
 
 @pytest.mark.parametrize("bad", [0, 401, -3])
 def test_cell_out_of_range(bad):
-    with pytest.raises(ValueError, match="1..400"):
+    with pytest.raises(PlanningError, match="1..400"):
         PAPER.cell_center(bad)
 
 
@@ -63,9 +63,9 @@ def test_cell_at_edges_belong_inside():
     # an inner edge belongs to the cell right of / below it
     assert PAPER.cell_at(0.25, 4.9) == 2
     assert PAPER.cell_at(0.1, 4.75) == 21
-    with pytest.raises(ValueError, match="outside"):
+    with pytest.raises(PlanningError, match="outside"):
         PAPER.cell_at(5.01, 1.0)
-    with pytest.raises(ValueError, match="outside"):
+    with pytest.raises(PlanningError, match="outside"):
         PAPER.cell_at(1.0, -0.01)
 
 

@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from wsn_common.config import RobotConfig
+from wsn_common.errors import ConfigError
 from robot_client.kinematics import (Odometer, RobotState, braking_distance, step,
                                      stopping_speed)
 
@@ -105,11 +106,11 @@ def test_heading_follows_motion_and_is_kept_at_rest():
 def test_zero_dt_is_identity_and_bad_inputs_raise():
     s = RobotState(1.0, 1.0, 0.5, 0.1, 0.1)
     assert step(s, (1.0, 1.0), 0.0, CFG) is s
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         step(s, (1.0, 1.0), -0.01, CFG)
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         step(s, (math.nan, 0.0), DT, CFG)
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         braking_distance(1.0, 0.0)
 
 

@@ -200,13 +200,13 @@ async def test_overload_sheds_the_oldest_batches_and_accounts_for_every_reading(
         # 20 rounds of all 64 sensors arrive in one burst: more than the 200 readings allowed
         burst = [("node0", encode_readings(sensors.ids, np.full(64, k), np.full(64, now + 0.01 * k),
                                            np.full(64, np.nan))) for k in range(20)]
-        h.service._on_readings(burst)
+        h.service.accept_burst(burst)
         await wait_for(lambda: core.counters.received == 20 * 64, what="the burst accounted for")
         c = core.counters
         assert c.dropped >= 20 * 64 - 200 - 64 and c.applied + c.dropped == 20 * 64
         assert c.rejected == 0 and c.lost == 0  # shed oldest first: sequence numbers stay consistent
         # the readings kept are the newest: the next round follows on without a gap
-        h.service._on_readings([("node0", encode_readings(sensors.ids, np.full(64, 20), np.full(64, now + 0.3),
+        h.service.accept_burst([("node0", encode_readings(sensors.ids, np.full(64, 20), np.full(64, now + 0.3),
                                                           np.full(64, np.nan)))])
         assert c.lost == 0 and c.rejected == 0
     finally:

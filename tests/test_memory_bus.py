@@ -82,7 +82,7 @@ def test_queries_reach_every_matching_queryable_and_may_block():
     threading.Timer(0.05, release.set).start()
     replies = c.get("wsn/state/*?x=1", timeout_s=2.0)
     assert sorted(replies) == [("wsn/state/a", b"a"), ("wsn/state/b", b"slow:x=1")]
-    assert c.get("wsn/nothing") == []
+    assert c.get("wsn/nothing", timeout_s=0.5) == []
     net.close()
 
 

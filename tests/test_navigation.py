@@ -5,10 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from wsn_common.config import config_from_dict
-from wsn_common.geometry import Grid
 from ccd_server.planning.navigation import NO_PATH_COST, Navigator, path_cost
-from wsn_common.protocol import Goal, Pose
+from wsn_common.config import config_from_dict
+from wsn_common.errors import PlanningError
+from wsn_common.geometry import Grid
+from wsn_common.protocol import Goal, NoPathDetail, PlanReason, Pose
 from wsn_common.regions import DirtyRegion
 
 # 1.5 m x 1.0 m: 6 x 4 cells (24), raster 40 rows x 60 cols of 2.5 cm; robot radius 0.08 m
@@ -32,8 +33,8 @@ def box(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
     return (X >= x0) & (X <= x1) & (Y >= y0) & (Y <= y1)
 
 
-def navigator(S=None, U=None, pose=START) -> Navigator:
-    nav = Navigator(CFG, GRID)
+def navigator(S=None, U=None, pose=START, cfg=CFG) -> Navigator:
+    nav = Navigator(cfg, GRID)
     s0, u0 = free_map()
     nav.map_changed(DirtyRegion.full(GRID.shape), s0 if S is None else S, u0 if U is None else U)
     if pose is not None:
@@ -94,7 +95,7 @@ def test_goal_as_a_cell_ends_at_its_centre():
 @pytest.mark.parametrize("goal", [Goal(cell=25), Goal(x=1.6, y=0.5), Goal(x=0.5, y=-0.1)])
 def test_goal_off_the_map_raises(goal):
     nav = navigator()
-    with pytest.raises(ValueError):
+    with pytest.raises(PlanningError):
         nav.set_goal("a", goal)
 
 
@@ -166,7 +167,23 @@ def test_a_cheaper_way_opening_elsewhere_gives_cheaper_path():
     change_map(nav, S2, U)
     msg = only(nav.due(1.0 + STEP_S, 2))
     assert msg.reason == "cheaper_path" and msg.cost < detour.cost * 0.9
+    assert msg.reason is PlanReason.CHEAPER_PATH
     assert max(y for _x, y in msg.waypoints) < 0.7  # through the new gap
+
+
+def test_cheaper_fraction_and_waypoint_tolerance_come_from_the_config():
+    cfg = config_from_dict({"area": {"width_m": 1.5, "height_m": 1.0},
+                            "planner": {"cheaper_fraction": 0.99, "waypoint_cost_tolerance": 0.3}})
+    S, U = free_map()
+    S[box(0.72, 0.0, 0.78, 0.8)] = 0.0
+    nav = navigator(S, U, cfg=cfg)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    only(nav.due(1.0, 1))
+    assert nav.robots["a"].planner.cost_tolerance == 0.3
+    S2 = S.copy()
+    S2[box(0.72, 0.3, 0.78, 0.55)] = 1.0  # the same gap: not 99 % cheaper, so the plan stays
+    change_map(nav, S2, U)
+    assert nav.due(1.0 + STEP_S, 2) == []
 
 
 def test_unreachable_goal_gives_no_path_then_a_plan_when_it_opens():
@@ -177,7 +194,8 @@ def test_unreachable_goal_gives_no_path_then_a_plan_when_it_opens():
     nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
     msg = only(nav.due(1.0, 1))
     assert msg.reason == "no_path" and msg.waypoints == [] and msg.cost == NO_PATH_COST
-    assert msg.detail == "unreachable"
+    assert msg.detail == "unreachable" and msg.detail == NoPathDetail.UNREACHABLE
+    assert b'"reason":"no_path"' in msg.to_bytes() and b'"detail":"unreachable"' in msg.to_bytes()  # wire
     keep = only(nav.due(1.0 + REFRESH_S + 1e-9, 1))  # the no_path plan is kept alive too
     assert keep.plan_id == msg.plan_id and keep.waypoints == []
     S2 = S.copy()
@@ -262,6 +280,16 @@ def test_path_cost():
     assert path_cost(np.zeros((0, 2), int), w, lethal, 0.5) == 0.0
     lethal[1, 2] = True
     assert path_cost(p, w, lethal, 0.5) == float("inf")
+
+
+def test_path_cost_of_the_published_plan_is_its_cost():
+    S, U = free_map()
+    S[box(0.72, 0.0, 0.78, 0.8)] = 0.0
+    nav = navigator(S, U)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    msg = only(nav.due(1.0, 1))
+    tr = nav.robots["a"]
+    assert path_cost(tr.plan.path_rc, tr.cost.weight, tr.cost.lethal, RES) == pytest.approx(msg.cost, rel=1e-12)
 
 
 def test_walling_in_the_goal_under_a_plan_gives_no_path():

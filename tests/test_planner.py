@@ -1,4 +1,4 @@
-"""Planner: edge costs, no corner cutting, NoPath reasons, waypoints, and D* Lite == fresh A*.
+"""Planner: edge costs, no corner cutting, NoPath reasons, waypoints, errors, and D* Lite == fresh A*.
 
 Grids are written as the raster reads: row 0 is the TOP, column 0 the left; ``#`` is lethal.
 """
@@ -10,12 +10,14 @@ import math
 import numpy as np
 import pytest
 
-import wsn_common.gridsearch as planner_module
-from wsn_common.config import PlannerConfig
 from ccd_server.planning.costmap import CostField
+from wsn_common.config import PlannerConfig
+from wsn_common.errors import PlanningError
 from wsn_common.geometry import Grid
-from wsn_common.gridsearch import (IncrementalPlanner, NoPath, Plan, astar, rc_to_xy, waypoints,
-                                xy_to_rc)
+from wsn_common.gridsearch import dstar_lite
+from wsn_common.gridsearch import (DEFAULT_COST_TOLERANCE, IncrementalPlanner, NoPath, Plan, astar, edge_cost,
+                                   octile, path_cost, rc_to_xy, waypoints, xy_to_rc)
+from wsn_common.protocol import NoPathDetail
 from wsn_common.regions import DirtyRegion
 
 
@@ -190,8 +192,9 @@ def test_change_outside_the_search_focus_costs_no_expansion():
     dsl = IncrementalPlanner(w, leth, (20, 39))
     before = dsl.plan((20, 10))
     rows = np.arange(40 * 40) // 40
-    queued = (dsl._inner(dsl._pos) >= 0).ravel()
-    front = np.flatnonzero(queued & np.isfinite(dsl._inner(dsl._rhs)).ravel() & (np.abs(rows - 20) > 3))
+    state = dsl._state
+    queued = (dsl._inner(state.slot) >= 0).ravel()
+    front = np.flatnonzero(queued & np.isfinite(dsl._inner(state.rhs)).ravel() & (np.abs(rows - 20) > 3))
     assert front.size > 0
     w.flat[front] = 3.0
     dsl.update(front, w, leth)
@@ -229,8 +232,9 @@ def same_answer(got, ref, w, leth, start, goal, res):
 def check_queue(dsl: IncrementalPlanner) -> None:
     """D* Lite's queue invariants: the heap is ordered, every slot and position agree, and the
     queued points are exactly the locally inconsistent ones (g != rhs)."""
-    size = int(dsl._ist[0])
-    k1, k2, hn, pos = dsl._hk1[:size], dsl._hk2[:size], dsl._hn[:size], dsl._pos
+    state = dsl._state
+    size = int(state.heap_size[0])
+    k1, k2, hn, pos = state.heap_key1[:size], state.heap_key2[:size], state.heap_point[:size], state.slot
     for i in range(1, size):
         p = (i - 1) // 2
         assert (k1[p], k2[p]) <= (k1[i], k2[i]), "heap order"
@@ -238,7 +242,7 @@ def check_queue(dsl: IncrementalPlanner) -> None:
     queued = np.zeros(pos.size, dtype=bool)
     queued[hn] = True
     assert queued.sum() == (pos >= 0).sum() == size
-    np.testing.assert_array_equal(queued, dsl._g != dsl._rhs)
+    np.testing.assert_array_equal(queued, state.g != state.rhs)
 
 
 @pytest.mark.parametrize("seed", range(16))
@@ -251,7 +255,7 @@ def test_property_incremental_equals_fresh_astar(seed, monkeypatch):
     start = free_point(rng, leth)
     dsl = IncrementalPlanner(w, leth, goal, resolution_m=res)
     if seed % 2:  # exercise the km re-keying on every other seed
-        monkeypatch.setattr(planner_module, "_KM_REKEY_STEPS", 3.0)
+        monkeypatch.setattr(dstar_lite, "_KM_REKEY_STEPS", 3.0)
     for _ in range(30):
         got = dsl.plan(start)
         check_queue(dsl)
@@ -352,3 +356,79 @@ def test_world_conversions():
     xy = rc_to_xy(g, np.array([[0, 0], [9, 19]]))
     np.testing.assert_allclose(xy, [[0.025, 0.475], [0.975, 0.025]])
     assert xy_to_rc(g, 0.975, 0.025) == (9, 19)
+
+
+# ---- one edge rule, one heuristic, errors, tolerance -------------------------------------------
+
+
+def test_edge_cost_is_the_one_rule():
+    inf = np.inf
+    assert edge_cost(1.0, 3.0, 1.0, 3.0, False, 0.5) == pytest.approx(0.5 * (1 + 3) / 2)
+    assert edge_cost(1.0, 3.0, 2.0, 2.0, True, 0.5) == pytest.approx(0.5 * math.sqrt(2) * (1 + 3) / 2)
+    assert edge_cost(inf, 1.0, inf, 1.0, False, 1.0) == inf  # a lethal end
+    assert edge_cost(1.0, 1.0, inf, 1.0, True, 1.0) == inf  # a diagonal cutting a lethal corner
+    assert edge_cost(1.0, 1.0, 1.0, inf, True, 1.0) == inf
+
+
+def test_octile():
+    assert octile(3, -1, 2.0) == pytest.approx(2.0 * (3 + (math.sqrt(2) - 1)))
+    assert octile(-1, 3, 2.0) == octile(3, 1, 2.0)
+    assert octile(0, 0, 5.0) == 0.0
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_path_cost_of_a_plan_is_its_cost(seed):
+    rng = np.random.default_rng(300 + seed)
+    w, leth = random_field(rng, (20, 20))
+    goal, start = free_point(rng, leth), free_point(rng, leth)
+    for got in (astar(w, leth, start, goal, resolution_m=0.025),
+                IncrementalPlanner(w, leth, goal, resolution_m=0.025).plan(start)):
+        if isinstance(got, Plan):
+            assert path_cost(got.path_rc, w, leth, 0.025) == pytest.approx(got.cost, rel=1e-12)
+
+
+def test_no_path_reasons_are_the_contract_enum():
+    leth = grid("""
+        .#.
+    """)
+    w = np.ones(leth.shape)
+    for got in (astar(w, leth, (0, 0), (0, 2)), IncrementalPlanner(w, leth, (0, 2)).plan((0, 0))):
+        assert isinstance(got.reason, NoPathDetail) and got.reason == NoPathDetail.UNREACHABLE
+    assert NoPath("outside").reason is NoPathDetail.OUTSIDE
+
+
+def test_bad_inputs_raise_planning_error_and_change_nothing():
+    w = np.ones((6, 6))
+    leth = np.zeros((6, 6), dtype=bool)
+    with pytest.raises(PlanningError):
+        astar(w, np.zeros((6, 5), dtype=bool), (0, 0), (5, 5))
+    with pytest.raises(PlanningError):
+        IncrementalPlanner(np.where(np.eye(6, dtype=bool), 0.0, 1.0), leth, (5, 5))
+    dsl = IncrementalPlanner(w, leth, (5, 5))
+    before = dsl.plan((0, 0))
+    w2, leth2 = w.copy(), leth.copy()
+    leth2[2:4, 2:4] = True
+    with pytest.raises(PlanningError):
+        dsl.update(np.array([14, 36]), w2, leth2)  # 36 is outside the 6 x 6 raster
+    w2[0, 1] = np.nan
+    with pytest.raises(PlanningError):
+        dsl.update(np.array([14, 1]), w2, leth2)
+    with pytest.raises(PlanningError):
+        dsl.update(np.array([14]), w2[:5], leth2[:5])
+    again = dsl.plan((0, 0))  # nothing was taken: same answer, nothing to repair
+    assert again.expanded == 0 and again.cost == before.cost
+
+
+def test_waypoint_tolerance_is_a_parameter():
+    assert DEFAULT_COST_TOLERANCE == PlannerConfig().waypoint_cost_tolerance
+    rng = np.random.default_rng(7)
+    w = np.round(rng.uniform(1.0, 4.0, (30, 30)), 1)
+    leth = rng.random((30, 30)) < 0.15
+    start, goal = free_point(rng, leth), free_point(rng, leth)
+    answers = set()
+    for tol in (0.0, 0.05, 10.0):
+        for got in (astar(w, leth, start, goal, cost_tolerance=tol),
+                    IncrementalPlanner(w, leth, goal, cost_tolerance=tol).plan(start)):
+            np.testing.assert_array_equal(got.waypoints_rc, waypoints(got.path_rc, w, leth, 1.0, tol))
+            answers.add(len(got.waypoints_rc))
+    assert len(answers) > 1  # the tolerance made a difference on this field

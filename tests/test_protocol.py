@@ -1,4 +1,4 @@
-"""The wire contract (ccd_server/protocol.py), its documentation and the minimal example client."""
+"""The wire contract (wsn_common/protocol.py), its documentation and the minimal example client."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from wsn_common.errors import MessageError
+from wsn_common.errors import ConfigError, MessageError
 from wsn_common.protocol import (
     JSON_MESSAGES,
     MAX_READINGS_PER_BATCH,
@@ -28,7 +28,9 @@ from wsn_common.protocol import (
     Goal,
     Keys,
     MapUpdate,
+    NoPathDetail,
     PathMsg,
+    PlanReason,
     Pose,
     SensorAnnouncement,
     WorldCommand,
@@ -109,7 +111,7 @@ def test_decoded_records_are_a_private_copy():
 
 def test_encoder_refuses_oversized_batches():
     n = MAX_READINGS_PER_BATCH + 1
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         encode_readings(np.zeros(n, np.uint32), np.zeros(n, np.uint32), np.zeros(n), np.zeros(n))
 
 
@@ -295,7 +297,7 @@ def test_bad_ids_are_refused(bad):
     k = Keys()
     for helper in (k.readings, k.node_token, k.sensors, k.world_events, k.world_state,
                    k.robot_pose, k.robot_goal, k.robot_path):
-        with pytest.raises(ValueError):
+        with pytest.raises(MessageError):
             helper(bad)
 
 
@@ -321,6 +323,62 @@ def test_doc_names_every_key_and_message():
         assert f"`{key}`" in text, key
     for name in JSON_MESSAGES:
         assert f"`{name}`" in text, name
+
+
+def doc_table_after(anchor: str) -> list[str]:
+    """First-column values (backticks stripped) of the first table after ``<a id="anchor">``."""
+    lines = DOC.read_text(encoding="utf-8").splitlines()
+    start = lines.index(f'<a id="{anchor}"></a>')
+    rows, in_table = [], False
+    for line in lines[start + 1:]:
+        if line.startswith("|"):
+            in_table = True
+            rows.append(line)
+        elif in_table:
+            break
+    assert len(rows) >= 3 and set(rows[1]) <= set("|-: "), f"no table after {anchor}"
+    return [r.split("|")[1].strip().strip("`") for r in rows[2:]]
+
+
+@pytest.mark.parametrize("anchor, enum", [("plan-reasons", PlanReason), ("no-path-details", NoPathDetail)])
+def test_doc_tables_list_exactly_the_enum_values(anchor, enum):
+    listed = doc_table_after(anchor)
+    assert len(listed) == len(set(listed)), f"duplicate rows in the {anchor} table"
+    assert set(listed) == {m.value for m in enum}, f"docs/PROTOCOL.md {anchor} table vs {enum.__name__}"
+
+
+def test_path_messages_accept_only_the_plan_reasons():
+    msg = dict(plan_id=1, map_version=0, waypoints=[], cost=-1.0, reason="no_path", stamp=0.0,
+               detail=NoPathDetail.UNREACHABLE)
+    assert PathMsg.model_validate(msg).reason is PlanReason.NO_PATH
+    with pytest.raises(ValidationError):
+        PathMsg.model_validate({**msg, "reason": "because"})
+
+
+_DOC_PATH = re.compile(r"`((?:wsn_common|ccd_server|sensor_nodes|robot_client|examples)/[\w/]*\.py)"
+                       r"(?::([\w.]+))?`")
+_DOC_MODULE = re.compile(r"\b((?:wsn_common|ccd_server|sensor_nodes|robot_client)(?:\.\w+)+)")
+
+
+def _defines(source: str, name: str) -> bool:
+    return re.search(rf"^\s*(?:class|def)\s+{name}\b|^{name}\s*[:=]", source, re.M) is not None
+
+
+def test_doc_module_paths_match_the_layout():
+    text = DOC.read_text(encoding="utf-8")
+    paths = _DOC_PATH.findall(text)
+    assert len(paths) >= 10  # the doc does point into the code
+    for path, names in paths:
+        file = ROOT / path
+        assert file.is_file(), f"docs/PROTOCOL.md names {path}, which does not exist"
+        source = file.read_text(encoding="utf-8")
+        for name in filter(None, (names or "").split(".")):
+            assert _defines(source, name), f"docs/PROTOCOL.md names {path}:{names}; {name} is not in it"
+    for dotted in _DOC_MODULE.findall(text):  # e.g. python -m wsn_common.protocol
+        parts = dotted.split(".")
+        as_file = ROOT.joinpath(*parts).with_suffix(".py")
+        assert as_file.is_file() or (ROOT.joinpath(*parts) / "__init__.py").is_file(), \
+            f"docs/PROTOCOL.md names module {dotted}, which does not exist"
 
 
 # ---- the minimal example client ---------------------------------------------------------------
@@ -402,7 +460,7 @@ def test_tile_sums_round_trip_and_refusals():
     version, scale, region, back = decode_tile_sums(payload)
     assert (version, scale, region) == (7, 2.0**50, [10, 12, 20, 23])
     np.testing.assert_array_equal(back, sums)
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         encode_tile_sums(1, 1.0, [0, 1, 0, 1], sums)
     for bad in (b"", payload[:10], b"XXXX" + payload[4:], payload[:-8], payload + b"\0" * 8):
         with pytest.raises(MessageError):
@@ -417,5 +475,5 @@ def test_tile_keys():
     assert k.tile_of(k.tile_status("r1c0")) == "r1c0"
     with pytest.raises(MessageError):
         k.tile_of("site/a/robots/x/pose")
-    with pytest.raises(ValueError):
+    with pytest.raises(MessageError):
         k.tile_sums("bad/id")

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from wsn_common.io.zenoh_bus import Bus
-from ccd_server.mapping.cones import ConeFootprints
+from wsn_common.cone_footprints import ConeFootprints
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, scenario_sensors
-from ccd_server.service.map_service import MapService, untiled_message
+from ccd_server.service.tile_worker import TileWorkerService
+from ccd_server.service.tiling_announcer import untiled_message
 from ccd_server.service.nav_service import NavService
 from wsn_common.protocol import (
     CcdStatus,
@@ -29,6 +30,7 @@ from wsn_common.protocol import (
 from ccd_server.service.coordinator import UNROUTED, TiledMapService
 from wsn_common.tiling import TileLayout
 from sensor_nodes.node import SensorNode, node_share
+from sensor_nodes.routing import RouteStatus
 
 from conftest import wait_for
 from test_map_service import small_cfg
@@ -42,7 +44,7 @@ class TiledHarness:
         self.grid = Grid.from_config(cfg.area)
         self.layout = TileLayout.of(self.grid, spec)
         self.buses: list[Bus] = []
-        self.workers: dict[str, MapService] = {}
+        self.workers: dict[str, TileWorkerService] = {}
 
     def bus(self, **kw) -> Bus:
         b = Bus.open(self.cfg.network, **kw)
@@ -58,7 +60,7 @@ class TiledHarness:
         await wait_for(lambda: self.ccd.workers_alive == set(self.layout.ids), what="workers up")
 
     async def start_worker(self, tile_id):
-        w = MapService(self.cfg, self.bus(connect=[self.endpoint]), tile=self.layout.tile(tile_id))
+        w = TileWorkerService(self.cfg, self.bus(connect=[self.endpoint]), self.layout.tile(tile_id))
         await w.start()
         self.workers[tile_id] = w
 
@@ -98,8 +100,8 @@ def _routed_node(h: TiledHarness, bus: Bus) -> SensorNode:
 
 async def _learn_tiling(node: SensorNode):
     def routed():
-        node._apply_inbox()
-        return node._routes is not None
+        node.apply_inbox()
+        return node.routing.tiled
     await wait_for(routed, what="node learnt the tiling")
 
 
@@ -111,15 +113,13 @@ async def test_two_tiles_stitch_into_exactly_the_single_process_map(tiled):
     n = len(scenario_sensors(cfg))
     await wait_for(lambda: all(w.core.registry.sensors_alive() == n for w in h.workers.values())
                    and h.ccd.registry.sensors_alive() == n, what="placements accepted everywhere")
-    sent: list[bytes] = []
-    for i, (tid, member, pub) in enumerate(node._routes):
-        def capture(payload, _pub=pub):
-            sent.append(payload)
-            _pub.put(payload)
-        node._routes[i] = (tid, member, type("P", (), {"put": staticmethod(capture)})())
+    sent: list[bytes] = []  # every batch the node puts, as its own session delivers them
+    for key in node.routing.keys:
+        node_bus.subscribe(key, lambda _key, payload: sent.append(payload))
     for _ in range(12):
         node.tick()
         await asyncio.sleep(0.01)
+    await wait_for(lambda: len(sent) == node.counters.batches_sent, what="every batch captured")
     deliveries = sum(decode_readings(p).shape[0] for p in sent)
     assert deliveries > node.counters.readings_sent  # border sensors reach both tiles
     await wait_for(lambda: sum(w.core.counters.received for w in h.workers.values()) == deliveries,
@@ -194,20 +194,24 @@ async def test_node_routing_follows_the_ccd_announcement(tiled):
     h = tiled
     node = _routed_node(h, h.bus(connect=[h.endpoint]))
     await _learn_tiling(node)
-    ids = [r[0] for r in node._routes]
+    ids = [r.name for r in node.routing.routes]
     assert ids == h.layout.ids
+    assert node.routing.keys == [h.keys.tile_readings(t, "node0") for t in h.layout.ids]
     fp = ConeFootprints.of(h.grid, node.sensors, h.cfg.sensor_model)
     for k, t in enumerate(h.layout.tiles):  # exactly the sensors whose cones meet the tile
         b = fp.bbox
         want = (b[:, 1] > b[:, 0]) & (b[:, 0] < t.region.row1) & (b[:, 1] > t.region.row0) \
             & (b[:, 2] < t.region.col1) & (b[:, 3] > t.region.col0)
-        np.testing.assert_array_equal(node._routes[k][1], want)
-    node._set_tiling(untiled_message(h.grid))
-    assert node._routes is None  # a single-process CCD took over
+        np.testing.assert_array_equal(node.routing.routes[k].member, want)
+    node.follow_tiling(untiled_message(h.grid))
+    assert node.routing.status == RouteStatus.UNTILED  # a single-process CCD took over
+    assert node.routing.keys == [h.keys.readings("node0")]
     wrong = Tiling(spec="1x1", raster_shape=[40, 80], tiles=[TileInfo(id="r0c0", region=[0, 40, 0, 80])],
                    stamp=time.time())
-    node._set_tiling(wrong)
-    assert node._routes is None  # another scenario's raster: keep the untiled key, say so
+    node.follow_tiling(wrong)
+    # another scenario's raster: keep the untiled key, say so
+    assert node.routing.status == RouteStatus.RASTER_MISMATCH and "raster" in node.routing.reason
+    assert node.routing.keys == [h.keys.readings("node0")]
 
 
 async def test_navigation_plans_on_the_stitched_map(tiled):

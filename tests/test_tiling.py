@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from ccd_server.mapping.cones import ConeFootprints, ConeTable
+from ccd_server.mapping.cones import ConeTable
+from wsn_common.cone_footprints import ConeFootprints
 from wsn_common.config import AggregationConfig, AreaConfig, SensorLayoutConfig, SensorModelConfig
-from wsn_common.errors import ConfigError
+from wsn_common.errors import ConfigError, MessageError
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, build_sensor_array
 from wsn_common.regions import DirtyRegion
@@ -64,7 +65,7 @@ def test_windowed_table_is_the_full_table_restricted():
         got = {int(p): (x, w) for p, x, w in zip(sub.points[ss], sub.rho[ss], sub.weight[ss])}
         assert got == want  # same points, bit-identical distances and weights
         assert np.all(np.diff(sub.rho[ss]) >= 0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         ConeTable.build(GRID, SENSORS, MODEL, DirtyRegion(0, 50, 0, 10))
 
 
@@ -134,9 +135,9 @@ def test_stitched_map_refuses_mismatched_tiles_and_clears():
     agg = AggregationConfig()
     m = StitchedMap((4, 6), agg)
     m.write(DirtyRegion(0, 2, 0, 3), np.ones((2, 3, 2), dtype=np.int64), 2.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(MessageError):
         m.write(DirtyRegion(0, 2, 0, 3), np.ones((2, 3, 2), dtype=np.int64), 4.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(MessageError):
         m.write(DirtyRegion(3, 5, 0, 3), np.ones((2, 3, 2), dtype=np.int64), 2.0)
     m.clear(DirtyRegion(0, 4, 0, 6))
     assert not m.sums().any()

@@ -4,6 +4,7 @@ import math
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from wsn_common.config import AreaConfig, WorldConfig
 from wsn_common.geometry import Grid, SensorArray
@@ -80,9 +81,9 @@ def test_removing_a_scheduled_obstacle_emits_nothing_and_it_never_appears():
 
 def test_malformed_add_raises_and_changes_nothing():
     w = world({"id": "box", "shape": BOX})
-    with pytest.raises(ValueError):
+    with pytest.raises(ValidationError):
         w.add("box", {"type": "rect", "min": [1.0, 1.0], "max": [0.5, 2.0]})
-    with pytest.raises(ValueError):
+    with pytest.raises(ValidationError):
         w.add("x", {"type": "blob"})
     assert w.snapshot() == [{"id": "box", "shape": BOX}]
     assert w.advance(1.0) == []

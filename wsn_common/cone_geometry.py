@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from wsn_common.errors import ConfigError
 from wsn_common.geometry import SensorArray
 
 EDGE_TOLERANCE_M = 1e-9
@@ -78,8 +79,8 @@ class WorldGeometry:
         off = np.ascontiguousarray(self.polygon_offsets, dtype=np.int64).reshape(-1)
         circ = np.ascontiguousarray(self.circles, dtype=np.float64).reshape(-1, 3)
         if off.size == 0 or off[0] != 0 or np.any(np.diff(off) < 0) or off[-1] > seg.shape[0]:
-            raise ValueError("polygon_offsets must start at 0, never decrease and end within "
-                             "the segments")
+            raise ConfigError("polygon_offsets must start at 0, never decrease and end within "
+                              "the segments")
         object.__setattr__(self, "segments", seg)
         object.__setattr__(self, "polygon_offsets", off)
         object.__setattr__(self, "circles", circ)

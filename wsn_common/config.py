@@ -350,21 +350,35 @@ class ScenarioConfig(_Model):
 # --------------------------------------------------------------------------------------------
 
 
-def _format_validation_error(err: ValidationError, source: str) -> str:
+def _blame(loc: str, msg: str, source: str, overrides: list[str]) -> str:
+    """Where an invalid value came from: the ``--set`` override that set ``loc`` (or, for a
+    check across fields, the one its message names), else the file."""
+    for text in reversed(overrides):  # the last override of a field wins
+        path = ".".join(_parse_override(text)[0])
+        if loc != "(root)" and (loc == path or loc.startswith(path + ".") or path.startswith(loc + ".")):
+            return f"--set {text}"
+        if loc == "(root)" and f"{path}=" in msg:
+            return f"--set {text}"
+    return source
+
+
+def _format_validation_error(err: ValidationError, source: str, overrides: list[str] | None = None) -> str:
     lines = []
     for e in err.errors():
         loc = ".".join(str(p) for p in e["loc"]) or "(root)"
-        lines.append(f"{source}: {loc}: {e['msg']}")
+        msg = e["msg"].removeprefix("Value error, ")
+        origin = _blame(loc, msg, source, overrides or [])
+        lines.append(f"{origin}: {msg}" if loc == "(root)" else f"{origin}: {loc}: {msg}")
     return "\n".join(lines)
 
 
 def _parse_override(text: str) -> tuple[list[str], Any]:
     if "=" not in text:
-        raise ConfigError(f"override {text!r} is not of the form section.field=value")
+        raise ConfigError(f"--set {text}: not of the form section.field=value")
     path, raw = text.split("=", 1)
     keys = [k for k in path.strip().split(".") if k]
     if not keys:
-        raise ConfigError(f"override {text!r} names no field")
+        raise ConfigError(f"--set {text}: names no field")
     raw = raw.strip()
     try:
         value = json.loads(raw)
@@ -382,17 +396,19 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
         for k in keys[:-1]:
             nxt = node.setdefault(k, {})
             if not isinstance(nxt, dict):
-                raise ConfigError(f"override {text!r}: {k!r} is not a section")
+                raise ConfigError(f"--set {text}: {k!r} is not a section")
             node = nxt
         node[keys[-1]] = value
     return out
 
 
-def config_from_dict(data: dict[str, Any], source: str = "<config>") -> ScenarioConfig:
+def config_from_dict(data: dict[str, Any], source: str = "<config>",
+                     overrides: list[str] | None = None) -> ScenarioConfig:
+    """Validate ``data``; errors name ``source`` or the ``--set`` override that caused them."""
     try:
         return ScenarioConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_validation_error(err, source)) from None
+        raise ConfigError(_format_validation_error(err, source, overrides)) from None
 
 
 def load_config(path: str | Path | None, overrides: list[str] | None = None) -> ScenarioConfig:
@@ -414,7 +430,7 @@ def load_config(path: str | Path | None, overrides: list[str] | None = None) -> 
             raise ConfigError(f"{source}: not UTF-8 text") from None
     if overrides:
         data = apply_overrides(data, overrides)
-    return config_from_dict(data, source)
+    return config_from_dict(data, source, overrides)
 
 
 def dump_config(cfg: ScenarioConfig) -> str:

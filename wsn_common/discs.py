@@ -34,6 +34,26 @@ def disc_half_widths(radius_pts: float) -> np.ndarray:
     return np.floor(np.sqrt(np.maximum(radius_pts**2 - di**2, 0.0)) + DISC_TOLERANCE).astype(np.int64)
 
 
+
+def disc_offsets(radius_pts: float) -> np.ndarray:
+    """Every raster offset a disc covers, row by row (from :func:`disc_half_widths`).
+
+    Parameters
+    ----------
+    radius_pts : float
+        Disc radius in raster points (metres / resolution), >= 0.
+
+    Returns
+    -------
+    np.ndarray
+        Shape (k, 2), int64 ``(di, dj)`` with ``di^2 + dj^2 <= radius_pts^2``, sorted by di, then dj.
+    """
+    half = disc_half_widths(radius_pts)
+    r = (len(half) - 1) // 2
+    di = np.repeat(np.arange(-r, r + 1, dtype=np.int64), 2 * half + 1)
+    dj = np.concatenate([np.arange(-h, h + 1, dtype=np.int64) for h in half])
+    return np.stack([di, dj], axis=1)
+
 def dilate_disc(bad: np.ndarray, radius_pts: float, outside: bool = False) -> np.ndarray:
     """Points within ``radius_pts`` of a True point of ``bad`` (disc dilation), same shape.
 

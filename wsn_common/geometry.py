@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from wsn_common.config import AreaConfig, ScenarioConfig, SensorLayoutConfig, SensorModelConfig
-from wsn_common.errors import ConfigError
+from wsn_common.errors import ConfigError, PlanningError
 
 
 @dataclass(frozen=True)
@@ -73,11 +73,12 @@ class Grid:
     def _check_cell(self, cell_id) -> np.ndarray:
         c = np.asarray(cell_id, dtype=np.int64)
         if np.any((c < 1) | (c > self.n_cells)):
-            raise ValueError(f"cell id out of range 1..{self.n_cells}: {cell_id}")
+            raise PlanningError(f"cell id out of range 1..{self.n_cells}: {cell_id}")
         return c
 
     def cell_row_col(self, cell_id):
-        """Cell row (0 = top) and column (0 = left) of a cell ID (scalar or array)."""
+        """Cell row (0 = top) and column (0 = left) of a cell ID (scalar or array); an ID outside
+        1..N is an impossible query (``PlanningError``)."""
         c = self._check_cell(cell_id) - 1
         return c // self.n_cell_cols, c % self.n_cell_cols
 
@@ -101,11 +102,12 @@ class Grid:
         return x0, y1 - self.cell_m, x0 + self.cell_m, y1
 
     def cell_at(self, x, y):
-        """Cell ID containing world point(s) (x, y); points on the far edges belong inside."""
+        """Cell ID containing world point(s) (x, y); points on the far edges belong inside, points
+        outside the area raise ``PlanningError``."""
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         if np.any((x < 0) | (x > self.width_m) | (y < 0) | (y > self.height_m)):
-            raise ValueError("point outside the area")
+            raise PlanningError("point outside the area")
         col = np.minimum((x / self.cell_m).astype(np.int64), self.n_cell_cols - 1)
         row = np.minimum(((self.height_m - y) / self.cell_m).astype(np.int64), self.n_cell_rows - 1)
         out = self.cell_from_row_col(row, col)

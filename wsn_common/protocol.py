@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from wsn_common.config import Shape
-from wsn_common.errors import MessageError
+from wsn_common.errors import ConfigError, MessageError
 
 PROTOCOL_VERSION = 1
 NODE_ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
@@ -66,8 +66,10 @@ class Keys:
 
     @staticmethod
     def _check(kind: str, ident: str) -> str:
+        """The ids reaching here come from peers (tokens, key segments): the CLIs check their
+        own ``--node-id`` / ``--robot-id`` first (``ConfigError``)."""
         if not _ID_RE.match(ident):
-            raise ValueError(f"{kind} id {ident!r} must match {NODE_ID_PATTERN}")
+            raise MessageError(f"{kind} id {ident!r} must match {NODE_ID_PATTERN}")
         return ident
 
     def readings(self, node_id: str) -> str:
@@ -151,10 +153,10 @@ def encode_readings(sensor_id, seq, stamp, range_m) -> bytes:
     sid = np.asarray(sensor_id)
     n = int(sid.shape[0])
     if n > MAX_READINGS_PER_BATCH:
-        raise ValueError(f"batch of {n} readings exceeds {MAX_READINGS_PER_BATCH}")
+        raise ConfigError(f"batch of {n} readings exceeds {MAX_READINGS_PER_BATCH}")
     for name, arr in (("sensor_id", sid), ("seq", np.asarray(seq))):
         if arr.size and (np.min(arr) < 0 or np.max(arr) > 2**32 - 1):
-            raise ValueError(f"{name} must fit in an unsigned 32-bit integer")
+            raise ConfigError(f"{name} must fit in an unsigned 32-bit integer")
     rec = np.empty(n, dtype=READING_DTYPE)
     rec["sensor_id"] = sid
     rec["seq"] = seq
@@ -209,7 +211,7 @@ def encode_tile_sums(map_version: int, scale: float, region, sums: np.ndarray) -
     r0, r1, c0, c1 = (int(v) for v in region)
     arr = np.ascontiguousarray(sums, dtype="<i8")
     if arr.shape != (r1 - r0, c1 - c0, 2):
-        raise ValueError(f"sums of shape {arr.shape} do not fit region {[r0, r1, c0, c1]}")
+        raise ConfigError(f"sums of shape {arr.shape} do not fit region {[r0, r1, c0, c1]}")
     return _TILE_HEADER.pack(TILE_SUMS_MAGIC, PROTOCOL_VERSION, 0, 0, int(map_version), float(scale),
                              r0, r1, c0, c1) + arr.tobytes()
 

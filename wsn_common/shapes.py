@@ -17,7 +17,7 @@ _SHAPE_ADAPTER: TypeAdapter = TypeAdapter(Shape)
 
 
 def parse_shape(shape) -> RectShape | CircleShape | PolygonShape:
-    """A shape model from a model or its config dict; raises ``ValueError`` when malformed."""
+    """A shape model from a model or its config dict; ``pydantic.ValidationError`` when malformed."""
     if isinstance(shape, (RectShape, CircleShape, PolygonShape)):
         return shape
     return _SHAPE_ADAPTER.validate_python(shape)

@@ -33,9 +33,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from wsn_common.config import CircleShape, PolygonShape, RectShape, WorldConfig
+from wsn_common.config import CircleShape, WorldConfig
 from wsn_common.geometry import Grid
-from wsn_common.shapes import parse_shape, rasterize_shapes, shape_bounds, shape_contains, shape_outline
+from wsn_common.shapes import parse_shape, rasterize_shapes, shape_outline
 
 from wsn_common.cone_geometry import WorldGeometry
 
@@ -129,7 +129,7 @@ class World:
         """Add (or replace) an obstacle, active at once until removed. True if it replaced one.
 
         ``shape`` is a shape model or its config dict (``{"type": "rect", "min": [x, y],
-        "max": [x, y]}``); a malformed one raises ``ValueError`` and changes nothing.
+        "max": [x, y]}``); a malformed one raises ``pydantic.ValidationError`` and changes nothing.
         """
         parsed = parse_shape(shape)
         replaced = obstacle_id in self._obstacles

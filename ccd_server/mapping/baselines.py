@@ -18,6 +18,7 @@ import numpy as np
 from numba import njit
 
 from wsn_common.config import BaselineConfig, SensorModelConfig
+from wsn_common.errors import ConfigError
 from ccd_server.mapping.cones import ConeTable
 from wsn_common.geometry import Grid, SensorArray
 
@@ -74,7 +75,7 @@ class LogOddsGrid:
         self.grid, self.model, self.baseline = grid, model, baseline
         self.cones = ConeTable.build(grid, sensors, model) if cones is None else cones
         if self.cones.shape != grid.shape or self.cones.n_sensors != len(sensors):
-            raise ValueError("cone table does not match the grid or the sensor array")
+            raise ConfigError("cone table does not match the grid or the sensor array")
         self._flat = np.zeros(self.cones.n_points, dtype=np.float64)
         self.logodds = self._flat.reshape(grid.shape)
         self._l_occ = float(logit(baseline.p_occupied))
@@ -91,9 +92,9 @@ class LogOddsGrid:
         idx = np.ascontiguousarray(sensor_index, dtype=np.int64).ravel()
         rng = np.ascontiguousarray(ranges, dtype=np.float64).ravel()
         if rng.shape != idx.shape:
-            raise ValueError(f"{idx.size} sensor indices but {rng.size} ranges")
+            raise ConfigError(f"{idx.size} sensor indices but {rng.size} ranges")
         if idx.size and (idx.min() < 0 or idx.max() >= self.cones.n_sensors):
-            raise ValueError(f"sensor index out of range 0..{self.cones.n_sensors - 1}")
+            raise ConfigError(f"sensor index out of range 0..{self.cones.n_sensors - 1}")
         c = self.cones
         _logodds_kernel(idx, rng, c.offsets, c.rho, c.points, c.max_range_m, c.delta_r_m,
                         self._l_occ, self._l_free, float(self.baseline.logodds_clamp), self._flat)
@@ -106,7 +107,7 @@ class LogOddsGrid:
 def _cell_blocks(grid: Grid, a: np.ndarray) -> np.ndarray:
     k = grid.points_per_cell
     if a.shape != grid.shape:
-        raise ValueError(f"expected a raster of shape {grid.shape}, got {a.shape}")
+        raise ConfigError(f"expected a raster of shape {grid.shape}, got {a.shape}")
     return a.reshape(grid.n_cell_rows, k, grid.n_cell_cols, k)
 
 
@@ -117,7 +118,8 @@ def binary_occupancy_cells(grid: Grid, logodds: np.ndarray, occupied_probability
     ``logodds`` is a (rows, cols) raster (``LogOddsGrid.logodds``).
     """
     occupied = np.asarray(logodds, dtype=float) > float(logit(occupied_probability))
-    return (_cell_blocks(grid, occupied).any(axis=(1, 3)) * OCCUPIED).astype(np.uint8)
+    blocked = np.asarray(_cell_blocks(grid, occupied).any(axis=(1, 3)))
+    return (blocked * OCCUPIED).astype(np.uint8)
 
 
 def binary_occupancy(grid: Grid, logodds: np.ndarray, occupied_probability: float) -> np.ndarray:

@@ -15,130 +15,15 @@ that fills, each scanning only the sensor's bounding window of the raster.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-from numba import njit
 
+from wsn_common.cone_footprints import scan_args, scan_cones
 from wsn_common.config import SensorModelConfig
 from wsn_common.geometry import Grid, SensorArray
 from wsn_common.regions import DirtyRegion
-
-ANGLE_TOLERANCE_RAD = 1e-9
-"""Points this close outside the cone edge still count as inside (float noise on exact edges)."""
-
-
-@njit(cache=True)
-def _bearing_off(dx, dy, heading):
-    """Bearing of (dx, dy) minus heading, wrapped to [-pi, pi)."""
-    off = math.atan2(dy, dx) - heading
-    return off - 2.0 * math.pi * math.floor((off + math.pi) / (2.0 * math.pi))
-
-
-@njit(cache=True)
-def _scan(sx, sy, heading, half, radius, height, res, window, fill,
-          offsets, points, rho, theta, bbox, cover):
-    """Count (fill=False) or fill (fill=True) the cone points of every sensor.
-
-    Only raster rows ``window[0]:window[1]`` and columns ``window[2]:window[3]`` are scanned
-    (global indices, so each point's distance and bearing are computed exactly as on the full
-    raster); points and bboxes are stored in the window's own coordinates. The counting pass
-    also counts, per window point, the cones covering it (when ``cover`` is not empty)."""
-    n = sx.shape[0]
-    wr0, wr1, wc0, wc1 = window[0], window[1], window[2], window[3]
-    w_rows, w_cols = wr1 - wr0, wc1 - wc0
-    count_cover = cover.shape[0] > 0
-    for s in range(n):
-        r0 = max(wr0, int(math.floor((height - sy[s] - radius[s]) / res - 0.5)))
-        r1 = min(wr1, int(math.ceil((height - sy[s] + radius[s]) / res - 0.5)) + 1)
-        c0 = max(wc0, int(math.floor((sx[s] - radius[s]) / res - 0.5)))
-        c1 = min(wc1, int(math.ceil((sx[s] + radius[s]) / res - 0.5)) + 1)
-        k = offsets[s]
-        br0, br1, bc0, bc1 = w_rows, 0, w_cols, 0
-        for i in range(r0, r1):
-            dy = height - (i + 0.5) * res - sy[s]
-            for j in range(c0, c1):
-                dx = (j + 0.5) * res - sx[s]
-                d = math.sqrt(dx * dx + dy * dy)
-                if d > radius[s]:
-                    continue
-                off = 0.0 if d == 0.0 else _bearing_off(dx, dy, heading[s])
-                if abs(off) > half[s] + ANGLE_TOLERANCE_RAD:
-                    continue
-                li, lj = i - wr0, j - wc0
-                if fill:
-                    points[k] = li * w_cols + lj
-                    rho[k] = d
-                    theta[k] = off
-                else:
-                    br0 = min(br0, li)
-                    br1 = max(br1, li + 1)
-                    bc0 = min(bc0, lj)
-                    bc1 = max(bc1, lj + 1)
-                    if count_cover:
-                        cover[li * w_cols + lj] += 1
-                k += 1
-        if fill:
-            lo = offsets[s]
-            order = np.argsort(rho[lo:k], kind="mergesort")
-            points[lo:k] = points[lo:k][order]
-            rho[lo:k] = rho[lo:k][order]
-            theta[lo:k] = theta[lo:k][order]
-        else:
-            offsets[s + 1] = k
-            if br1 > br0:
-                bbox[s, 0] = br0
-                bbox[s, 1] = br1
-                bbox[s, 2] = bc0
-                bbox[s, 3] = bc1
-
-
-def _scan_args(grid: Grid, sensors: SensorArray, model: SensorModelConfig,
-               window: DirtyRegion | None):
-    rows, cols = grid.shape
-    window = DirtyRegion.full(grid.shape) if window is None else window
-    if not (0 <= window.row0 < window.row1 <= rows and 0 <= window.col0 < window.col1 <= cols):
-        raise ValueError(f"window {window.as_list()} is not a non-empty part of the raster {grid.shape}")
-    half = np.ascontiguousarray(sensors.aperture_rad, dtype=np.float64) / 2.0
-    radius = np.ascontiguousarray(sensors.max_range_m, dtype=np.float64) + model.delta_r_m
-    args = (np.ascontiguousarray(sensors.x_m, dtype=np.float64),
-            np.ascontiguousarray(sensors.y_m, dtype=np.float64),
-            np.ascontiguousarray(sensors.heading_rad, dtype=np.float64), half, radius,
-            float(grid.height_m), float(grid.resolution_m),
-            np.array([window.row0, window.row1, window.col0, window.col1], dtype=np.int64))
-    return args, len(sensors), window
-
-
-@dataclass(frozen=True)
-class ConeFootprints:
-    """Where the cones fall, without building the table: what routing and fixed-point scaling
-    need to know about the whole raster (cheap: one counting pass, no cone entries stored).
-
-    Attributes
-    ----------
-    bbox : (n, 4) int64, each sensor's cone bbox ``row0, row1, col0, col1`` on the full raster
-        (all zero for a sensor that sees no point), equal to ``ConeTable.build(...).bbox``.
-    max_cover : int, the most cones covering any one raster point.
-    """
-
-    bbox: np.ndarray
-    max_cover: int
-
-    @classmethod
-    def of(cls, grid: Grid, sensors: SensorArray, model: SensorModelConfig, *,
-           count_cover: bool = True) -> "ConeFootprints":
-        """``count_cover=False`` skips the per-point count (``max_cover`` is then 0)."""
-        args, n, _ = _scan_args(grid, sensors, model, None)
-        offsets = np.zeros(n + 1, dtype=np.int64)
-        bbox = np.zeros((n, 4), dtype=np.int64)
-        empty_i = np.zeros(0, dtype=np.int64)
-        empty_f = np.zeros(0, dtype=np.float64)
-        cover = np.zeros(grid.shape[0] * grid.shape[1] if count_cover else 0, dtype=np.int32)
-        _scan(*args, False, offsets, empty_i, empty_f, empty_f, bbox, cover)
-        return cls(bbox=bbox, max_cover=int(cover.max()) if cover.size else 0)
-
 
 @dataclass(frozen=True, eq=False)
 class ConeTable:
@@ -181,19 +66,19 @@ class ConeTable:
         """
         from ccd_server.mapping.fuzzy_model import angular_modulation, f_radial
 
-        args, n, window = _scan_args(grid, sensors, model, window)
+        args, n, window = scan_args(grid, sensors, model, window)
         half = args[3]
         offsets = np.zeros(n + 1, dtype=np.int64)
         bbox = np.zeros((n, 4), dtype=np.int64)
         empty_i = np.zeros(0, dtype=np.int64)
         empty_f = np.zeros(0, dtype=np.float64)
         no_cover = np.zeros(0, dtype=np.int32)
-        _scan(*args, False, offsets, empty_i, empty_f, empty_f, bbox, no_cover)
+        scan_cones(*args, False, offsets, empty_i, empty_f, empty_f, bbox, no_cover)
         m = int(offsets[-1])
         points = np.empty(m, dtype=np.int64)
         rho = np.empty(m, dtype=np.float64)
         theta = np.empty(m, dtype=np.float64)
-        _scan(*args, True, offsets, points, rho, theta, bbox, no_cover)
+        scan_cones(*args, True, offsets, points, rho, theta, bbox, no_cover)
         weight = f_radial(rho, model.d_v_m)
         if model.angular_modulation:
             owner_half = np.repeat(half, np.diff(offsets))
@@ -247,4 +132,4 @@ class ConeTable:
         return inv_offsets, order
 
 
-__all__ = ["ConeTable", "ConeFootprints", "ANGLE_TOLERANCE_RAD"]
+__all__ = ["ConeTable"]

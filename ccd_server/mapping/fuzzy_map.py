@@ -50,6 +50,7 @@ import numpy as np
 from numba import njit
 
 from wsn_common.config import AggregationConfig, SensorModelConfig
+from wsn_common.errors import ConfigError
 from ccd_server.mapping.cones import ConeTable
 from ccd_server.mapping.fuzzy_model import UNION_CODES, FuzzySets, derive_sets, from_transformed, reading_memberships, to_transformed
 from wsn_common.geometry import Grid, SensorArray
@@ -305,6 +306,8 @@ class MapViews:
     """The fuzzy sets of a map that provides its transformed sums (``_transformed``): shared by
     the fast map, the reference map and the tiled CCD's stitched map."""
 
+    aggregation: AggregationConfig  # set by each subclass: the union and its lambda
+
     def _transformed(self, region: DirtyRegion | None) -> tuple[np.ndarray, np.ndarray]:
         raise NotImplementedError
 
@@ -335,7 +338,7 @@ class _WindowedMapViews(MapViews):
 def _check_index(n_sensors: int, sensor_index) -> np.ndarray:
     idx = np.ascontiguousarray(sensor_index, dtype=np.int64).ravel()
     if idx.size and (idx.min() < 0 or idx.max() >= n_sensors):
-        raise ValueError(f"sensor index out of range 0..{n_sensors - 1}")
+        raise ConfigError(f"sensor index out of range 0..{n_sensors - 1}")
     return idx
 
 
@@ -344,7 +347,7 @@ def _check_readings(n_sensors: int, sensor_index, ranges, stamps):
     rng = np.ascontiguousarray(ranges, dtype=np.float64).ravel()
     stp = np.ascontiguousarray(stamps, dtype=np.float64).ravel()
     if rng.shape != idx.shape or stp.shape != idx.shape:
-        raise ValueError(f"{idx.size} sensor indices, {rng.size} ranges and {stp.size} stamps")
+        raise ConfigError(f"{idx.size} sensor indices, {rng.size} ranges and {stp.size} stamps")
     return idx, rng, stp
 
 
@@ -380,7 +383,7 @@ class FuzzyMap(_WindowedMapViews):
         self.cones = c = ConeTable.build(grid, sensors, model, window) if cones is None else cones
         self.shape = (self.window.row1 - self.window.row0, self.window.col1 - self.window.col0)
         if c.shape != self.shape or c.n_sensors != len(sensors):
-            raise ValueError("cone table does not match the grid (or window) or the sensor array")
+            raise ConfigError("cone table does not match the grid (or window) or the sensor array")
         n, w = len(sensors), aggregation.window_readings
         union, lam = aggregation.union, aggregation.dombi_lambda
         self._union = UNION_CODES[union]
@@ -510,16 +513,16 @@ class FuzzyMap(_WindowedMapViews):
         """Fold another map's evidence and windows into this one (the CCD's local -> global merge).
 
         Both maps must share grid, sensor array and settings, and each sensor's windowed
-        readings must live in one of them only (ValueError otherwise). The result equals one
+        readings must live in one of them only (``ConfigError`` otherwise). The result equals one
         accumulation of both maps' readings, bit for bit and in any merge order.
         """
         if (other.window != self.window or len(other.sensors) != len(self.sensors)
                 or other.aggregation != self.aggregation or other.model != self.model
                 or other.scale != self.scale):
-            raise ValueError("can only merge maps of the same grid, sensors and settings")
+            raise ConfigError("can only merge maps of the same grid, sensors and settings")
         theirs = np.flatnonzero(other._fill > 0)
         if np.any(self._fill[theirs] > 0):
-            raise ValueError("both maps hold readings of the same sensor; merge disjoint sensor sets")
+            raise ConfigError("both maps hold readings of the same sensor; merge disjoint sensor sets")
         if theirs.size == 0:
             return DirtyRegion.none()
         if self._union == _MAX:
@@ -536,7 +539,7 @@ class FuzzyMap(_WindowedMapViews):
     def merge(cls, maps: list["FuzzyMap"]) -> "FuzzyMap":
         """A new map holding the merged evidence of ``maps`` (sharing the first one's cone table)."""
         if not maps:
-            raise ValueError("nothing to merge")
+            raise ConfigError("nothing to merge")
         first = maps[0]
         out = cls(first.grid, first.sensors, first.model, first.aggregation, cones=first.cones,
                   window=first.window)

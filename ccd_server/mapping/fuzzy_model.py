@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from wsn_common.config import SensorModelConfig
+from wsn_common.errors import ConfigError
 
 # ---- named levels -----------------------------------------------------------------------------
 UNIONS = ("dombi", "max", "algebraic_sum")
@@ -126,7 +127,7 @@ def reading_memberships(rho, theta_off, r: float, model: SensorModelConfig, *,
 # ---- unions -----------------------------------------------------------------------------------
 def _check_union(union: str) -> None:
     if union not in UNIONS:
-        raise ValueError(f"unknown union {union!r}; expected one of {UNIONS}")
+        raise ConfigError(f"unknown union {union!r}; expected one of {UNIONS}")
 
 
 def to_transformed(mu, union: str, lam: float = 1.0) -> np.ndarray:

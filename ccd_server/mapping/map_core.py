@@ -1,8 +1,9 @@
 """The CCD's map state machine, sans-IO: bytes and announcements in, map and counters out.
 
 ``MapCore`` composes the sensor registry (who hosts what, which readings are valid), the fuzzy
-map, the log-odds baseline and the robot-echo filter. The asyncio/Zenoh service only feeds it
-payloads and publishes what it returns; tests drive it directly with bytes.
+map, the log-odds baseline and the robot-echo filter. The asyncio service shells
+(``ccd_server.service``) only feed it payloads, through ``backlog.ReadingBacklog``, and publish
+what it returns; tests drive it directly with bytes.
 
 Accounting invariant (checked by tests): every reading of every batch that reaches
 ``on_batches`` ends in exactly one of ``applied``, ``filtered`` (explained by a robot: not
@@ -22,8 +23,8 @@ import numpy as np
 
 from ccd_server.mapping.baselines import LogOddsGrid, binary_occupancy
 from wsn_common.config import ScenarioConfig
-from wsn_common.errors import MessageError
-from ccd_server.mapping.cones import ConeFootprints
+from wsn_common.errors import ConfigError, MessageError
+from wsn_common.cone_footprints import ConeFootprints
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, scenario_sensors
 from wsn_common.protocol import CcdStatus, SensorAnnouncement, decode_readings, peek_reading_count
@@ -209,8 +210,8 @@ class MapCore:
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The map file's arrays (``build-map``'s ``.npz`` and the ``ccd/map`` reply)."""
-        if self.tile is not None:
-            raise ValueError("a tile worker holds one tile; the coordinator serves the map")
+        if self.tile is not None:  # a configuration that has no whole map to give
+            raise ConfigError("a tile worker holds one tile; the coordinator serves the map")
         return map_arrays(self.cfg, self.grid, self.map, self.logodds, self.truth)
 
     def to_npz(self) -> bytes:
@@ -242,5 +243,5 @@ def map_arrays(cfg: ScenarioConfig, grid: Grid, fmap: FuzzyMap, logodds: LogOdds
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)
+    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
     return buf.getvalue()

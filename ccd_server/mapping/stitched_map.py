@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from wsn_common.config import AggregationConfig
+from wsn_common.errors import MessageError
 from ccd_server.mapping.fuzzy_map import MapViews
 from wsn_common.regions import DirtyRegion
 
@@ -40,12 +41,12 @@ class StitchedMap(MapViews):
         rows, cols = self.shape
         if region.is_empty or not (0 <= region.row0 and region.row1 <= rows
                                    and 0 <= region.col0 and region.col1 <= cols):
-            raise ValueError(f"region {region.as_list()} is not inside the raster {self.shape}")
+            raise MessageError(f"region {region.as_list()} is not inside the raster {self.shape}")
         if self.scale is None:
             self.scale = float(scale)
         elif float(scale) != self.scale:
-            raise ValueError(f"tile sums at scale {scale} do not match the map's {self.scale}: "
-                             "the workers run different scenarios")
+            raise MessageError(f"tile sums at scale {scale} do not match the map's {self.scale}: "
+                               "the workers run different scenarios")
         self._t[region.slices] = sums
         self.version += 1
         return region

@@ -44,7 +44,8 @@ from numba import njit
 
 from wsn_common.config import PlannerConfig
 from wsn_common.geometry import Grid
-from wsn_common.discs import DISC_TOLERANCE, FAR_POINTS, dilate_padded, disc_half_widths
+from wsn_common.discs import DISC_TOLERANCE, dilate_padded, disc_half_widths
+from wsn_common.errors import ConfigError, PlanningError
 from wsn_common.regions import DirtyRegion
 
 @njit(cache=True)
@@ -144,12 +145,17 @@ class CostField:
         ``safe_threshold``, ``risk_weight`` and ``cost_step`` are used.
     robot_radius_m : float
         This robot's radius, metres (its footprint disc).
+
+    Raises
+    ------
+    ConfigError
+        ``resolution_m <= 0`` or ``robot_radius_m < 0``.
     """
 
     def __init__(self, shape: tuple[int, int], resolution_m: float, planner: PlannerConfig,
                  robot_radius_m: float) -> None:
         if resolution_m <= 0 or robot_radius_m < 0:
-            raise ValueError("resolution_m must be > 0 and robot_radius_m >= 0")
+            raise ConfigError("resolution_m must be > 0 and robot_radius_m >= 0")
         self.shape = (int(shape[0]), int(shape[1]))
         self.resolution_m = float(resolution_m)
         self.config = planner
@@ -222,11 +228,16 @@ class CostField:
         -------
         np.ndarray
             Shape (k,), int64, sorted flat row-major indices.
+
+        Raises
+        ------
+        PlanningError
+            ``s`` or ``u`` does not have ``self.shape``.
         """
         s = np.asarray(s)
         u = np.asarray(u)
         if s.shape != self.shape or u.shape != self.shape:
-            raise ValueError(f"S and U must have shape {self.shape}, got {s.shape} and {u.shape}")
+            raise PlanningError(f"S and U must have shape {self.shape}, got {s.shape} and {u.shape}")
         if region is None or not self._filled:
             window = DirtyRegion.full(self.shape)
         else:
@@ -237,7 +248,7 @@ class CostField:
         return self._refresh_window(s, u, window)
 
     # ---- overlays -----------------------------------------------------------------------------
-    def _disc_points(self, center_rc: tuple[float, float], radius_m: float
+    def _disc_points(self, center_rc: Sequence[float] | np.ndarray, radius_m: float
                      ) -> tuple[DirtyRegion, np.ndarray]:
         """Bounding box (clipped) and mask of the raster points within ``radius_m`` of a centre."""
         rp = radius_m / self.resolution_m
@@ -266,7 +277,7 @@ class CostField:
         centers = np.asarray(centers_rc, dtype=float).reshape(-1, 2)
         radii = np.asarray(radii_m, dtype=float).reshape(-1)
         if len(radii) != len(centers):
-            raise ValueError("centers_rc and radii_m must have the same length")
+            raise PlanningError("centers_rc and radii_m must have the same length")
         dirty = list(self._disc_boxes)
         for box in dirty:
             self._others[box.slices] = False
@@ -349,7 +360,7 @@ class CostField:
         if s.dtype != np.float64:
             s = s.astype(np.float64)
         with_weight = u is not None
-        if not with_weight:
+        if u is None:
             u = s  # not read
         elif u.dtype != np.float64:
             u = u.astype(np.float64)

@@ -12,10 +12,12 @@ service feeds ``Navigator`` three kinds of input and asks it what to publish:
 ``due(now)`` replans (a cheap D* Lite repair) the robots whose costs changed, at most once per
 ``replan_min_interval_s``, and returns a ``PathMsg`` only when the robot should change course:
 what is left of the current plan crosses a lethal point now, or the repaired path is cheaper
-than it by more than ``CHEAPER_FRACTION`` (``map_changed`` when the change touched the current
-path's corridor, ``cheaper_path`` when it happened elsewhere); for a new goal (``new_goal``);
-and as a periodic keep-alive of the same plan (``refresh``). A robot with no way to its goal
-gets an empty ``no_path`` plan. Sensor noise therefore does not make the plan flicker.
+than it by more than ``cfg.planner.cheaper_fraction`` (``map_changed`` when the change touched
+the current path's corridor, ``cheaper_path`` when it happened elsewhere); for a new goal
+(``new_goal``); and as a periodic keep-alive of the same plan (``refresh``). A robot with no way
+to its goal gets an empty ``no_path`` plan. Sensor noise therefore does not make the plan
+flicker. Reasons are :class:`~wsn_common.protocol.PlanReason` members, no-path details
+:class:`~wsn_common.protocol.NoPathDetail` members.
 """
 
 from __future__ import annotations
@@ -25,34 +27,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wsn_common.config import ScenarioConfig
 from ccd_server.planning.costmap import CostField, raster_position
-from wsn_common.discs import dilate_disc
+from wsn_common.config import ScenarioConfig
+from wsn_common.discs import dilate_disc, disc_offsets
+from wsn_common.errors import PlanningError
 from wsn_common.geometry import Grid
-from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, rc_to_xy, xy_to_rc
-from wsn_common.protocol import Goal, PathMsg, Pose
+from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, path_cost, rc_to_xy, xy_to_rc
+from wsn_common.protocol import Goal, NoPathDetail, PathMsg, PlanReason, Pose
 from wsn_common.regions import DirtyRegion
 
 NO_PATH_COST = -1.0  # the cost field of a no_path message (JSON has no infinity)
-CHEAPER_FRACTION = 0.02
-BLOCK_HYSTERESIS = 0.1  # S margin below the safe threshold that makes a current plan blocked  # a repaired path must be this much cheaper to replace the current one
-_SQRT2 = np.sqrt(2.0)
-
-
-def path_cost(path_rc: np.ndarray, weight: np.ndarray, lethal: np.ndarray, resolution_m: float) -> float:
-    """Cost of a raster path on given costs (inf if it crosses a lethal point); same edge rule
-    as the planner: length x mean of the two end weights."""
-    p = np.asarray(path_rc, dtype=np.int64).reshape(-1, 2)
-    if p.shape[0] == 0:
-        return 0.0
-    if lethal[p[:, 0], p[:, 1]].any():
-        return float("inf")
-    if p.shape[0] == 1:
-        return 0.0
-    d = np.abs(np.diff(p, axis=0)).sum(axis=1)
-    length = np.where(d == 2, _SQRT2, 1.0) * resolution_m
-    w = weight[p[:, 0], p[:, 1]]
-    return float(np.sum(length * (w[:-1] + w[1:]) / 2.0))
 
 
 @dataclass
@@ -91,15 +75,15 @@ class Navigator:
         return self.robots[robot_id]
 
     def set_goal(self, robot_id: str, goal: Goal) -> None:
-        """A new goal: fresh cost field and planner. Raises ValueError for a goal off the map."""
+        """A new goal: fresh cost field and planner. Raises PlanningError for a goal off the map."""
         tr = self.track(robot_id)
         if goal.cell is not None:
             if not 1 <= goal.cell <= self.grid.n_cells:
-                raise ValueError(f"goal cell {goal.cell} is not in 1..{self.grid.n_cells}")
+                raise PlanningError(f"goal cell {goal.cell} is not in 1..{self.grid.n_cells}")
             gx, gy = self.grid.cell_center(goal.cell)
         else:
-            if not self.grid.contains(goal.x, goal.y):
-                raise ValueError(f"goal ({goal.x}, {goal.y}) is outside the area")
+            if goal.x is None or goal.y is None or not self.grid.contains(goal.x, goal.y):
+                raise PlanningError(f"goal ({goal.x}, {goal.y}) is outside the area")
             gx, gy = goal.x, goal.y
         if goal.radius_m is not None:
             tr.radius_m = goal.radius_m
@@ -108,7 +92,8 @@ class Navigator:
         tr.cost.update(self.S, self.U, None)
         self._apply_overlays(tr)
         tr.planner = IncrementalPlanner(tr.cost.weight, tr.cost.lethal, xy_to_rc(self.grid, gx, gy),
-                                        resolution_m=self.grid.resolution_m)
+                                        resolution_m=self.grid.resolution_m,
+                                        cost_tolerance=self.cfg.planner.waypoint_cost_tolerance)
         tr.plan = None
         tr.plan_path = None
         tr.corridor = None
@@ -118,8 +103,8 @@ class Navigator:
         """Answer an impossible goal with an empty ``no_path`` plan (the robot must stop)."""
         tr = self.track(robot_id)
         tr.planner = tr.cost = None
-        tr.plan = NoPath("outside")
-        msg = self._message(tr, "no_path", now, map_version)
+        tr.plan = NoPath(NoPathDetail.OUTSIDE)
+        msg = self._message(tr, PlanReason.NO_PATH, now, map_version)
         msg.detail = why
         return msg
 
@@ -132,19 +117,21 @@ class Navigator:
 
     def _apply_overlays(self, tr: RobotTrack) -> None:
         cost = tr.cost
+        if cost is None:
+            return
         if tr.pose is not None:
             # the robot's own footprint moves along its path by design: not a reason to replan
             rc = raster_position(self.grid, tr.pose.x, tr.pose.y)
             self._feed(tr, cost.set_cleared_disc(rc, tr.radius_m), near_path_matters=False)
             body = tr.radius_m + self.cfg.planner.own_body_margin_m
             self._feed(tr, cost.set_own_body(rc, body, self.S), near_path_matters=False)
-        others = [o for o in self.robots.values() if o is not tr and o.pose is not None]
-        centers = [raster_position(self.grid, o.pose.x, o.pose.y) for o in others]
+        others = [(o.pose, o.radius_m) for o in self.robots.values() if o is not tr and o.pose is not None]
+        centers = [raster_position(self.grid, pose.x, pose.y) for pose, _ in others]
         self._feed(tr, cost.set_lethal_discs(np.asarray(centers, dtype=float).reshape(-1, 2),
-                                             [o.radius_m for o in others]))
+                                             [radius for _, radius in others]))
 
     def _feed(self, tr: RobotTrack, changed: np.ndarray, *, near_path_matters: bool = True) -> None:
-        if changed.size == 0 or tr.planner is None:
+        if changed.size == 0 or tr.planner is None or tr.cost is None:
             return
         tr.planner.update(changed, tr.cost.weight, tr.cost.lethal)
         tr.dirty = True
@@ -169,24 +156,27 @@ class Navigator:
     def _really_blocked(self, tr: RobotTrack, path: np.ndarray) -> bool:
         """Hysteresis for keeping a plan: a lethal point of the current path blocks it only if
         the robot's footprint shrunk by one raster point there still meets S below
-        ``safe_threshold - BLOCK_HYSTERESIS`` (outside its own body), or another robot."""
-        lethal_pts = path[tr.cost.lethal[path[:, 0], path[:, 1]]]
+        ``safe_threshold - block_hysteresis`` (outside its own body), or another robot."""
+        cost = tr.cost
+        assert cost is not None, "only a robot with a goal has a plan to keep"
+        lethal_pts = path[cost.lethal[path[:, 0], path[:, 1]]]
         if lethal_pts.size == 0:
             return False
-        if tr.cost.others_mask[lethal_pts[:, 0], lethal_pts[:, 1]].any():
+        if cost.others_mask[lethal_pts[:, 0], lethal_pts[:, 1]].any():
             return True
-        offs = _disc_offsets(max(tr.radius_m / self.grid.resolution_m - 1.0, 0.0))
+        offs = disc_offsets(max(tr.radius_m / self.grid.resolution_m - 1.0, 0.0))
         pts = (lethal_pts[:, None, :] + offs[None, :, :]).reshape(-1, 2)
         rows, cols = self.grid.shape
         inside = (pts[:, 0] >= 0) & (pts[:, 0] < rows) & (pts[:, 1] >= 0) & (pts[:, 1] < cols)
         if not inside.all():
             return True
         s = self.S[pts[:, 0], pts[:, 1]]
-        body = tr.cost.body_mask[pts[:, 0], pts[:, 1]]
-        return bool(np.any((s < self.cfg.planner.safe_threshold - BLOCK_HYSTERESIS) & ~body))
+        body = cost.body_mask[pts[:, 0], pts[:, 1]]
+        pc = self.cfg.planner
+        return bool(np.any((s < pc.safe_threshold - pc.block_hysteresis) & ~body))
 
     # ---- outputs --------------------------------------------------------------------------------
-    def _message(self, tr: RobotTrack, reason: str, now: float, map_version: int) -> PathMsg:
+    def _message(self, tr: RobotTrack, reason: PlanReason, now: float, map_version: int) -> PathMsg:
         tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
         plan = tr.plan
         if isinstance(plan, Plan):
@@ -198,9 +188,9 @@ class Navigator:
             msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=wps,
                           cost=float(plan.cost), reason=reason, stamp=now)
         else:
-            detail = plan.reason if isinstance(plan, NoPath) else "no plan"
+            detail = plan.reason if isinstance(plan, NoPath) else NoPathDetail.NO_PLAN
             msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
-                          reason="no_path", stamp=now, detail=detail)
+                          reason=PlanReason.NO_PATH, stamp=now, detail=detail)
         tr.last_msg = msg
         tr.last_sent_t = now
         return msg
@@ -217,42 +207,44 @@ class Navigator:
                     out.append((tr.robot_id, msg))
                     continue
             if tr.last_msg is not None and now - tr.last_sent_t >= refresh_s:
-                m = tr.last_msg.model_copy(update={"stamp": now, "reason": "refresh"})
+                m = tr.last_msg.model_copy(update={"stamp": now, "reason": PlanReason.REFRESH})
                 tr.last_sent_t = now
                 out.append((tr.robot_id, m))
         return out
 
     def _replan(self, tr: RobotTrack, now: float, map_version: int) -> PathMsg | None:
-        start = xy_to_rc(self.grid, tr.pose.x, tr.pose.y)
-        new = tr.planner.plan(start)
+        cost, planner, pose = tr.cost, tr.planner, tr.pose
+        assert cost is not None and planner is not None and pose is not None, "due() checks these"
+        start = xy_to_rc(self.grid, pose.x, pose.y)
+        new = planner.plan(start)
         tr.last_plan_t = now
         tr.dirty = False
         old_path = tr.plan_path
         touched, tr.touched_corridor = tr.touched_corridor, False
-        reason = None
+        reason: PlanReason | None = None
         if tr.new_goal:
-            reason = "new_goal"
+            reason = PlanReason.NEW_GOAL
         elif isinstance(new, NoPath):
             if isinstance(tr.plan, Plan) and not self._really_blocked(tr, _remaining(old_path, start)):
                 reason = None  # a flicker (e.g. at the goal's edge): keep driving the current plan
             elif not (isinstance(tr.plan, NoPath) and tr.plan.reason == new.reason):
-                reason = "no_path"
+                reason = PlanReason.NO_PATH
         elif not isinstance(tr.plan, Plan):
-            reason = "map_changed"
+            reason = PlanReason.MAP_CHANGED
         else:
             remaining = _remaining(old_path, start)
-            old_cost = path_cost(remaining, tr.cost.weight, tr.cost.lethal, self.grid.resolution_m)
+            old_cost = path_cost(remaining, cost.weight, cost.lethal, self.grid.resolution_m)
             if not np.isfinite(old_cost) and not self._really_blocked(tr, remaining):
                 # only a flicker at the edge of the lethal zone (the optimal path hugs it):
                 # price the old path as if those points were free
-                lethal = tr.cost.lethal.copy()
+                lethal = cost.lethal.copy()
                 lethal[remaining[:, 0], remaining[:, 1]] = False
-                old_cost = path_cost(remaining, tr.cost.weight, lethal, self.grid.resolution_m)
+                old_cost = path_cost(remaining, cost.weight, lethal, self.grid.resolution_m)
             # keep the current plan while it is still passable and not clearly worse
             if not np.isfinite(old_cost):
-                reason = "map_changed"
-            elif new.cost < old_cost * (1.0 - CHEAPER_FRACTION):
-                reason = "map_changed" if touched else "cheaper_path"
+                reason = PlanReason.MAP_CHANGED
+            elif new.cost < old_cost * (1.0 - self.cfg.planner.cheaper_fraction):
+                reason = PlanReason.MAP_CHANGED if touched else PlanReason.CHEAPER_PATH
         tr.new_goal = False
         if reason is None:
             return None
@@ -266,13 +258,6 @@ class Navigator:
             tr.plan_path = None
             tr.corridor = None
         return self._message(tr, reason, now, map_version)
-
-
-def _disc_offsets(radius_pts: float) -> np.ndarray:
-    k = int(np.floor(radius_pts))
-    di, dj = np.mgrid[-k:k + 1, -k:k + 1]
-    keep = di**2 + dj**2 <= radius_pts**2 + 1e-9
-    return np.stack([di[keep], dj[keep]], axis=1)
 
 
 def _remaining(path: np.ndarray | None, start_rc: tuple[int, int]) -> np.ndarray:

@@ -1,6 +1,6 @@
 """The tiled CCD's coordinator: the workers' tiles stitched into one map, served and planned on.
 
-``ccd-server run --tiles COLSxROWS`` runs one worker process per tile (``MapService(tile=...)``)
+``ccd-server run --tiles COLSxROWS`` runs one worker process per tile (``TileWorkerService``)
 and this coordinator in the main process. Zenoh does all the routing:
 
 - the coordinator announces the layout on ``ccd/tiling``; nodes then publish each sensor's
@@ -13,10 +13,15 @@ and this coordinator in the main process. Zenoh does all the routing:
 - it tells the workers the robots' discs (``ccd/robot_discs``) for their echo filters.
 
 A worker whose liveliness token goes away has its tile cleared to indeterminate (never left
-safe on old evidence) until it, or its restart, sends the tile again. Readings a node still
+safe on old evidence) until it, or its restart, sends the tile again. Sums count only from a
+worker whose token is there: a dead worker's sample or snapshot reply that arrives after its
+token went (Zenoh does not order liveliness against data) must not refill the wiped tile; a
+starting worker's sums that overtake its token are not lost either, as the coordinator asks
+for the whole tile when the token appears. Readings a node still
 publishes on the untiled key are counted (``not_routed_to_a_tile``), never silently lost.
 
-Threads: Zenoh callbacks only push into an ``AsyncInbox``; state changes on the event loop.
+Threads: transport callbacks only push ``feed_messages`` into an ``AsyncInbox``; state changes
+on the event loop.
 """
 
 from __future__ import annotations
@@ -25,17 +30,29 @@ import asyncio
 import logging
 import threading
 import time
-from collections.abc import Callable
 
 import numpy as np
 
-from wsn_common.io.inbox import AsyncInbox
-from wsn_common.io.zenoh_bus import Bus
-from wsn_common.config import ScenarioConfig
-from wsn_common.errors import ConfigError, WsnError
-from wsn_common.geometry import Grid, scenario_sensors
 from ccd_server.mapping.map_core import map_arrays, npz_bytes
-from ccd_server.service.map_service import MapFeed, announce_tiling, fetch_truth, tiling_message
+from ccd_server.mapping.registry import SensorRegistry
+from ccd_server.mapping.stitched_map import StitchedMap
+from ccd_server.service.feed_messages import (
+    NodeLiveliness,
+    PlacementsArrived,
+    TileStatusArrived,
+    TileSumsArrived,
+    TruthFetched,
+    WorkerLiveliness,
+    WorldChanged,
+)
+from ccd_server.service.map_feed import MapFeed
+from ccd_server.service.tiling_announcer import announce_tiling, tiling_message
+from ccd_server.service.world_truth import fetch_truth
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import ConfigError, MessageError, WsnError
+from wsn_common.geometry import Grid, scenario_sensors
+from wsn_common.io.inbox import AsyncInbox
+from wsn_common.io.transport import Transport
 from wsn_common.protocol import (
     CcdStatus,
     Keys,
@@ -46,8 +63,6 @@ from wsn_common.protocol import (
     peek_reading_count,
 )
 from wsn_common.regions import DirtyRegion
-from ccd_server.mapping.registry import SensorRegistry
-from ccd_server.mapping.stitched_map import StitchedMap
 from wsn_common.tiling import TileLayout
 
 log = logging.getLogger("ccd_server.tiled")
@@ -60,7 +75,7 @@ class TiledMapService(MapFeed):
     """Offers the navigation service what ``MapService`` offers: ``grid``, ``version``,
     ``sets(region)``, ``set_robot_discs``, ``map_listeners``, ``robot_ids``, ``status()``."""
 
-    def __init__(self, cfg: ScenarioConfig, bus: Bus, layout: TileLayout) -> None:
+    def __init__(self, cfg: ScenarioConfig, bus: Transport, layout: TileLayout) -> None:
         super().__init__()
         self.cfg = cfg
         self.bus = bus
@@ -71,7 +86,6 @@ class TiledMapService(MapFeed):
         self.sensors = scenario_sensors(cfg)
         self.registry = SensorRegistry(self.sensors, cfg.ccd.placement_tolerance_m)
         self.truth = np.zeros(self.grid.shape, dtype=np.uint8)
-        self.robot_ids: Callable[[], list[str]] = lambda: []
         self.worker_status: dict[str, CcdStatus] = {}
         self.workers_alive: set[str] = set()
         self.started = time.time()
@@ -88,19 +102,19 @@ class TiledMapService(MapFeed):
         k = self.keys
         self._update_pub = self.bus.publisher(k.ccd_map_updates, json_payload=True)
         self._discs_pub = self.bus.publisher(k.ccd_robot_discs, json_payload=True)
-        self.bus.subscribe(k.tile_sums_all, lambda key, p: inbox.push(("sums", key, p)))
-        self.bus.subscribe(k.tile_status_all, lambda key, p: inbox.push(("status", key, p)))
+        self.bus.subscribe(k.tile_sums_all, lambda key, p: inbox.push(self._tile_message(TileSumsArrived, key, p)))
+        self.bus.subscribe(k.tile_status_all, lambda key, p: inbox.push(self._tile_message(TileStatusArrived, key, p)))
         self.bus.subscribe(k.readings_all, self._on_unrouted)
-        self.bus.subscribe(k.sensors_all, lambda key, p: inbox.push(("announce", key, p)))
-        self.bus.subscribe(k.world_events_all, lambda key, p: inbox.push(("world", key, p)))
+        self.bus.subscribe(k.sensors_all, lambda key, p: inbox.push(PlacementsArrived(p)))
+        self.bus.subscribe(k.world_events_all, lambda key, p: inbox.push(WorldChanged()))
         self.bus.liveliness_subscribe(
-            k.nodes_all, lambda key, alive: inbox.push(("node", k.last_segment(key), alive)))
+            k.nodes_all, lambda key, alive: inbox.push(NodeLiveliness(k.last_segment(key), alive)))
         self.bus.liveliness_subscribe(
-            k.tile_workers_all, lambda key, alive: inbox.push(("worker", k.last_segment(key), alive)))
+            k.tile_workers_all, lambda key, alive: inbox.push(WorkerLiveliness(k.last_segment(key), alive)))
         self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.to_npz), False))
         self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(lambda: self.status().to_bytes()), True))
-        self._tasks = [announce_tiling(self.bus, k, tiling_message(self.grid, self.layout)),
-                       asyncio.create_task(self._publish_loop(), name="updates")]
+        self._tasks = [announce_tiling(self.bus, k, tiling_message(self.grid, self.layout), self.cfg.ccd.tiling_repeat_s),
+                       asyncio.create_task(self._map_updates_loop(), name="updates")]
         self._spawn(self._ask_placements, k.sensors_all)
         self._spawn(self._refresh_truth)
         log.info("tiled CCD up: %s tiles (%s) over raster %s", self.layout.spec,
@@ -125,8 +139,16 @@ class TiledMapService(MapFeed):
         self._discs_pub.put(msg.to_bytes())
 
     # ---- messages (on the loop) ------------------------------------------------------------------
+    def _tile_message(self, cls, key: str, payload: bytes):
+        """Transport thread: a worker's message; a key that names no tile is passed on as-is
+        (``MessageError`` on the loop, counted in the log there)."""
+        try:
+            return cls(self.keys.tile_of(key), payload)
+        except MessageError:
+            return cls(key, payload)
+
     def _on_unrouted(self, key: str, payload: bytes) -> None:
-        """Zenoh thread: a node publishing as if the CCD were one process. Counted, not applied."""
+        """Transport thread: a node publishing as if the CCD were one process. Counted, not applied."""
         n = peek_reading_count(payload) or 0
         with self._unrouted_lock:
             first = self._unrouted == 0
@@ -137,37 +159,47 @@ class TiledMapService(MapFeed):
                         self.keys.last_segment(key), key)
 
     def _on_messages(self, items: list) -> None:
-        for kind, key, arg in items:
+        for msg in items:
             try:
-                if kind == "sums":
-                    self._on_sums(self.keys.tile_of(key), arg)
-                elif kind == "status":
-                    self.worker_status[self.keys.tile_of(key)] = CcdStatus.from_bytes(arg)
-                elif kind == "announce":
-                    self.registry.announce(SensorAnnouncement.from_bytes(arg))
-                elif kind == "node":
-                    if arg:
-                        self.registry.node_alive(key)
-                        self._spawn(self._ask_placements, self.keys.sensors(key))
-                    else:
-                        self.registry.node_dead(key)
-                elif kind == "worker":
-                    self._on_worker(key, arg)
-                elif kind == "world":
-                    self._spawn(self._refresh_truth)
-                elif kind == "truth":
-                    self.truth = arg
-            except (WsnError, ValueError) as err:
-                log.warning("ignored a %s message on %s: %s", kind, key, err)
+                self._handle(msg)
+            except (WsnError, ValueError) as err:  # ValueError: a codec's shape check
+                log.warning("ignored a %s: %s", type(msg).__name__, err)
+
+    def _handle(self, msg: object) -> None:
+        if isinstance(msg, TileSumsArrived):
+            self._on_sums(msg.tile_id, msg.payload)
+        elif isinstance(msg, TileStatusArrived):
+            self.worker_status[msg.tile_id] = CcdStatus.from_bytes(msg.payload)
+        elif isinstance(msg, PlacementsArrived):
+            self.registry.announce(SensorAnnouncement.from_bytes(msg.payload))
+        elif isinstance(msg, NodeLiveliness):
+            if msg.alive:
+                self.registry.node_alive(msg.node_id)
+                self._spawn(self._ask_placements, self.keys.sensors(msg.node_id))
+            else:
+                self.registry.node_dead(msg.node_id)
+        elif isinstance(msg, WorkerLiveliness):
+            self._on_worker(msg.tile_id, msg.alive)
+        elif isinstance(msg, WorldChanged):
+            self._spawn(self._refresh_truth)
+        elif isinstance(msg, TruthFetched):
+            self.truth = msg.truth
+        else:
+            log.error("no handler for message %r", msg)
 
     def _on_sums(self, tile_id: str, payload: bytes) -> None:
         tile = self.layout.tile(tile_id)  # ConfigError for a tile not ours
+        if tile_id not in self.workers_alive:
+            # a dead worker's late sample or snapshot reply: its tile stays indeterminate (a
+            # starting worker's early sums are asked for again when its token appears)
+            log.debug("ignored sums of tile %s, whose worker is not up", tile_id)
+            return
         version, scale, region_list, sums = decode_tile_sums(payload)
         region = DirtyRegion(*region_list)
         if region.is_empty:
             return
         if region.intersection(tile.region) != region:
-            raise ValueError(f"tile {tile_id} sent sums for {region_list}, outside its {tile.region.as_list()}")
+            raise MessageError(f"tile {tile_id} sent sums for {region_list}, outside its {tile.region.as_list()}")
         if version < self._tile_version[tile_id]:
             return  # older than what we hold (a snapshot overtaken by an update)
         self._tile_version[tile_id] = version
@@ -192,17 +224,19 @@ class TiledMapService(MapFeed):
 
     # ---- background queries -------------------------------------------------------------------
     def _ask_placements(self, selector: str) -> None:
-        for key, payload in self.bus.get(selector, 2.0):
-            self._inbox.push(("announce", key, payload))
+        for _key, payload in self.bus.get(selector, self.cfg.network.query_timeout_s):
+            self._inbox.push(PlacementsArrived(payload))
 
     def _ask_sums(self, tile_id: str) -> None:
-        for _key, payload in self.bus.get(self.keys.tile_sums(tile_id), 5.0):
-            self._inbox.push(("sums", self.keys.tile_sums(tile_id), payload))
+        """Executor: a worker's whole tile (it waits up to ``ccd.query_reply_timeout_s`` for its
+        loop, so this query does too)."""
+        for _key, payload in self.bus.get(self.keys.tile_sums(tile_id), self.cfg.ccd.query_reply_timeout_s):
+            self._inbox.push(TileSumsArrived(tile_id, payload))
 
     def _refresh_truth(self) -> None:
-        truth = fetch_truth(self.bus, self.keys, self.grid)
+        truth = fetch_truth(self.bus, self.keys, self.grid, self.cfg.network.query_timeout_s)
         if truth is not None:
-            self._inbox.push(("truth", "", truth))
+            self._inbox.push(TruthFetched(truth))
 
     # ---- views ----------------------------------------------------------------------------------
     def status(self) -> CcdStatus:

@@ -11,22 +11,38 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from dataclasses import dataclass
 
-from wsn_common.io.inbox import AsyncInbox
-from wsn_common.io.zenoh_bus import Bus
-from wsn_common.config import ScenarioConfig
-from wsn_common.errors import MessageError
 from ccd_server.planning.navigation import Navigator
+from ccd_server.service.map_feed import NavigableMap
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import MessageError, PlanningError
+from wsn_common.io.inbox import AsyncInbox
+from wsn_common.io.transport import Transport
 from wsn_common.protocol import Goal, Keys, Pose
 from wsn_common.regions import DirtyRegion
 
 log = logging.getLogger("ccd_server.nav")
 
-TICK_S = 0.01
+
+@dataclass(frozen=True)
+class PoseArrived:
+    """A robot's ``robots/{id}/pose`` sample (key and payload as received)."""
+
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class GoalArrived:
+    """A robot's ``robots/{id}/goal`` sample (key and payload as received)."""
+
+    key: str
+    payload: bytes
 
 
 class NavService:
-    def __init__(self, cfg: ScenarioConfig, bus: Bus, maps) -> None:
+    def __init__(self, cfg: ScenarioConfig, bus: Transport, maps: NavigableMap) -> None:
         """``maps``: a ``MapService`` or a tiled CCD's ``TiledMapService`` (``grid``, ``version``,
         ``sets(region)``, ``set_robot_discs``, ``map_listeners``, ``robot_ids``)."""
         self.cfg = cfg
@@ -37,14 +53,15 @@ class NavService:
         self._dirty = DirtyRegion.full(maps.grid.shape)
         self._pubs: dict[str, object] = {}
         self._task: asyncio.Task | None = None
+        self._inbox: AsyncInbox | None = None
         self.malformed = 0
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
-        inbox = AsyncInbox(loop, self._on_messages)
+        self._inbox = inbox = AsyncInbox(loop, self._on_messages)
         k = self.keys
-        self.bus.subscribe(k.robot_pose_all, lambda key, p: inbox.push(("pose", key, p)))
-        self.bus.subscribe(k.robot_goal_all, lambda key, p: inbox.push(("goal", key, p)))
+        self.bus.subscribe(k.robot_pose_all, lambda key, p: inbox.push(PoseArrived(key, p)))
+        self.bus.subscribe(k.robot_goal_all, lambda key, p: inbox.push(GoalArrived(key, p)))
         self.maps.map_listeners.append(self._on_map)
         self.maps.robot_ids = lambda: sorted(self.nav.robots)
         self._task = asyncio.create_task(self._loop(), name="nav")
@@ -56,32 +73,34 @@ class NavService:
                 await self._task
             except asyncio.CancelledError:
                 pass
+        if self._inbox is not None:
+            self._inbox.close()
 
     def _on_map(self, dirty: DirtyRegion) -> None:
         self._dirty = self._dirty.union(dirty)
 
     def _on_messages(self, items: list) -> None:
         poses_changed = False
-        for kind, key, payload in items:
+        for msg in items:
             try:
-                rid = self.keys.robot_of(key)
-                if kind == "pose":
-                    self.nav.set_pose(rid, Pose.from_bytes(payload))
+                rid = self.keys.robot_of(msg.key)
+                if isinstance(msg, PoseArrived):
+                    self.nav.set_pose(rid, Pose.from_bytes(msg.payload))
                     poses_changed = True
                 else:
-                    goal = Goal.from_bytes(payload)
+                    goal = Goal.from_bytes(msg.payload)
                     self._sync_map()
                     try:
                         self.nav.set_goal(rid, goal)
-                    except ValueError as err:  # a well-formed goal we cannot plan to: say so
+                    except PlanningError as err:  # a well-formed goal we cannot plan to: say so
                         log.warning("robot %s: goal refused: %s", rid, err)
-                        msg = self.nav.refuse_goal(rid, str(err), time.time(), self.maps.version)
-                        self._publisher(rid).put(msg.to_bytes())
+                        refusal = self.nav.refuse_goal(rid, str(err), time.time(), self.maps.version)
+                        self._publisher(rid).put(refusal.to_bytes())
                         continue
                     log.info("robot %s: new goal %s", rid, self.nav.robots[rid].goal_xy)
             except (MessageError, ValueError) as err:
                 self.malformed += 1
-                log.warning("ignored %s message on %s: %s", kind, key, err)
+                log.warning("ignored a %s on %s: %s", type(msg).__name__, msg.key, err)
         if poses_changed:
             self.maps.set_robot_discs(self.nav.robot_discs())
 
@@ -98,7 +117,7 @@ class NavService:
 
     async def _loop(self) -> None:
         while True:
-            await asyncio.sleep(TICK_S)
+            await asyncio.sleep(self.cfg.ccd.nav_tick_s)
             self._sync_map()
             now = time.time()
             for rid, msg in self.nav.due(now, self.maps.version):

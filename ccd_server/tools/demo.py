@@ -5,7 +5,8 @@ For each mode (``global``: the robot follows the CCD's plans on the fuzzy global
 loopback (``ccd-server run``, ``sensor-nodes run``, ``robot-client run``), waits for the map to
 warm up, sends the robot from cell 1 to cell 121, and records when the obstacles appeared
 (the nodes' world events) and every plan the robot received. It then prints and saves the
-comparison and draws both trajectories over the final fuzzy map.
+comparison and draws both trajectories over the final fuzzy map, into ``out/demo`` (ignored
+by git; ``make publish-figures`` passes ``--out docs/figures`` to refresh the published ones).
 """
 
 from __future__ import annotations
@@ -13,10 +14,6 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -25,109 +22,91 @@ from pathlib import Path
 
 import numpy as np
 
-from wsn_common.io.zenoh_bus import Bus
-from wsn_common.io.cli import exit_on_config_error, setup_logging
-from wsn_common.config import load_config
+from wsn_common.config import ScenarioConfig, load_config
+from wsn_common.errors import WsnError
 from wsn_common.geometry import Grid, scenario_sensors
+from wsn_common.io.cli import describe, exit_on_config_error, setup_logging
+from wsn_common.io.endpoints import free_endpoint
+from wsn_common.io.supervisor import Supervisor
+from wsn_common.io.zenoh_bus import Bus
 from wsn_common.protocol import CcdStatus, Keys, WorldEvent
 
-WARMUP_TIMEOUT_S = 120.0  # a cold machine first compiles the numba kernels (tens of seconds)
+DEFAULT_OUT = Path("out") / "demo"  # ignored by git; docs/figures holds the published run
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+class DemoFailed(WsnError):
+    """A demo run did not get as far as a result (no warm map, no robot trace)."""
 
 
 def _say(text: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {text}", flush=True)
 
 
-class Processes:
-    def __init__(self) -> None:
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, args: list[str], log_path: Path) -> subprocess.Popen:
-        log = open(log_path, "wb")
-        p = subprocess.Popen([sys.executable, "-m", *args], stdout=log, stderr=subprocess.STDOUT,
-                             stdin=subprocess.DEVNULL, env=os.environ.copy())
-        self.procs.append(p)
-        return p
-
-    def stop(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in self.procs:
-            try:
-                p.wait(timeout=8)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-        self.procs.clear()
-
-
-def _status(bus: Bus, keys: Keys) -> CcdStatus | None:
+def _status(bus: Bus, cfg: ScenarioConfig) -> CcdStatus | None:
     try:
-        replies = bus.get(keys.ccd_status, timeout_s=1.0)
+        replies = bus.get(Keys(cfg.network.prefix).ccd_status, timeout_s=cfg.network.query_timeout_s)
         return CcdStatus.model_validate_json(replies[0][1]) if replies else None
     except Exception:
         return None
 
 
-def run_mode(config: str, mode: str, workdir: Path, timeout_s: float, tiles: str | None = None) -> dict:
+def run_mode(config: str, mode: str, workdir: Path, timeout_s: float, tiles: str | None = None, *,
+             warmup_timeout_s: float = 120.0, stop_grace_s: float = 8.0) -> dict:
+    """One mode's run; ``stop_grace_s`` must exceed the CCD's own ``ccd.worker_stop_grace_s``
+    so a tiled CCD can stop its workers before it is killed."""
     cfg = load_config(config)
     keys = Keys(cfg.network.prefix)
-    ep = _free_endpoint()
+    ep = free_endpoint()
     epoch = time.time()
-    procs = Processes()
+    procs = Supervisor(stop_grace_s=stop_grace_s, kind="demo process")
     events: list[WorldEvent] = []
     lock = threading.Lock()
     n_sensors = len(scenario_sensors(cfg))
     try:
         _say(f"{mode}: starting ccd-server on {ep}{f' with {tiles} tile workers' if tiles else ''} "
              f"and {cfg.nodes.count} sensor-node processes")
-        procs.start(["ccd_server.cli", "run", "--config", config, "--listen", ep, "--no-baselines",
-                     "--report-s", "5", *(["--tiles", tiles] if tiles else [])], workdir / f"{mode}_ccd.log")
-        procs.start(["sensor_nodes.cli", "run", "--config", config, "--connect", ep,
-                     "--epoch", repr(epoch)], workdir / f"{mode}_nodes.log")
+        procs.start("ccd", [sys.executable, "-m", "ccd_server.cli", "run", "--config", config, "--listen", ep,
+                            "--no-baselines", "--report-s", "5", *(["--tiles", tiles] if tiles else [])],
+                    log_path=workdir / f"{mode}_ccd.log")
+        procs.start("nodes", [sys.executable, "-m", "sensor_nodes.cli", "run", "--config", config,
+                              "--connect", ep, "--epoch", repr(epoch)], log_path=workdir / f"{mode}_nodes.log")
         with Bus.open(cfg.network, connect=[ep]) as bus:
             bus.subscribe(keys.world_events_all, lambda k, p: (lock.acquire(), events.append(WorldEvent.model_validate_json(p)), lock.release()))
-            deadline = time.time() + WARMUP_TIMEOUT_S
+            deadline = time.time() + warmup_timeout_s
             st = None
             while time.time() < deadline:
-                st = _status(bus, keys)
+                st = _status(bus, cfg)
                 if st and st.sensors_alive == n_sensors and st.readings_applied >= 2 * cfg.aggregation.window_readings * n_sensors:
                     break
                 time.sleep(0.3)
             else:
-                raise RuntimeError(f"map did not warm up within {WARMUP_TIMEOUT_S} s (last status: {st})")
+                raise DemoFailed(f"map did not warm up within {warmup_timeout_s} s (last status: {st})")
             _say(f"{mode}: map warm ({st.sensors_alive} sensors, {st.readings_applied} readings); starting the robot")
             trace = workdir / f"{mode}_trace.json"
-            robot_args = ["robot_client.cli", "run", "--config", config, "--robot-id", "r1", "--connect", ep,
+            robot_args = [sys.executable, "-m", "robot_client.cli", "run", "--config", config, "--robot-id", "r1", "--connect", ep,
                           "--trace", str(trace), "--duration", str(timeout_s), "--epoch", repr(epoch)]
             if mode == "local_only":
                 robot_args.append("--local-only")
-            robot = procs.start(robot_args, workdir / f"{mode}_robot.log")
+            procs.start("robot", robot_args, log_path=workdir / f"{mode}_robot.log")
             t_report = time.time()
-            while robot.poll() is None:
+            while procs.returncode("robot") is None:
                 time.sleep(0.2)
                 if time.time() - t_report >= 2.0:
-                    st = _status(bus, keys)
+                    st = _status(bus, cfg)
                     with lock:
                         n_ev = len(events)
                     _say(f"{mode}: robot driving... map v{st.map_version if st else '?'}, "
                          f"{n_ev} world events so far")
                     t_report = time.time()
             final_map = None
-            replies = bus.get(keys.ccd_map, timeout_s=3.0)
+            # the CCD may take up to ccd.query_reply_timeout_s to build the map reply
+            replies = bus.get(keys.ccd_map, timeout_s=cfg.ccd.query_reply_timeout_s)
             if replies:
                 with np.load(io.BytesIO(replies[0][1])) as z:
                     final_map = {k: z[k] for k in z.files}
-            final_status = _status(bus, keys)
+            final_status = _status(bus, cfg)
         if not trace.exists():
-            raise RuntimeError(f"{mode}: the robot wrote no trace; see {workdir / (mode + '_robot.log')}")
+            raise DemoFailed(f"{mode}: the robot wrote no trace; see {workdir / (mode + '_robot.log')}")
         run = json.loads(trace.read_text())
         run["world_events"] = [e.model_dump() for e in events]
         run["final_status"] = final_status.model_dump() if final_status else None
@@ -168,11 +147,16 @@ def summarise(run: dict, grid: Grid, truth: np.ndarray | None, goal_cell: int) -
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m ccd_server.tools.demo", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--config", default="configs/paper_dynamic.toml")
-    ap.add_argument("--out", default="docs/figures", help="folder for the comparison JSON and PNG")
-    ap.add_argument("--modes", default="global,local_only")
+    ap = argparse.ArgumentParser(prog="python -m ccd_server.tools.demo", description=describe(__doc__),
+                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    ap.add_argument("--config", default="configs/paper_dynamic.toml", help="the scenario")
+    ap.add_argument("--out", default=None,
+                    help=f"folder for the comparison JSON and PNG (default: {DEFAULT_OUT}, "
+                         f"or {DEFAULT_OUT}_tiles_COLSxROWS with --tiles)")
+    ap.add_argument("--modes", default="global,local_only", help="comma-separated: global, local_only")
     ap.add_argument("--timeout", type=float, default=40.0, help="seconds each robot may drive")
+    ap.add_argument("--warmup-timeout-s", type=float, default=120.0,
+                    help="seconds the map may take to warm up (a cold machine first compiles the kernels)")
     ap.add_argument("--logs", default=None, help="keep the processes' logs in this folder")
     ap.add_argument("--tiles", default=None, metavar="COLSxROWS",
                     help="run the CCD sharded over tile workers (ccd-server run --tiles)")
@@ -181,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     with exit_on_config_error():
         cfg = load_config(args.config)
     grid = Grid.from_config(cfg.area)
-    out = Path(args.out)
+    out = Path(args.out) if args.out else (
+        DEFAULT_OUT.with_name(f"{DEFAULT_OUT.name}_tiles_{args.tiles}") if args.tiles else DEFAULT_OUT)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     results, maps = {}, {}
@@ -191,8 +176,9 @@ def main(argv: list[str] | None = None) -> int:
             Path(tmp).mkdir(parents=True, exist_ok=True)
         for mode in args.modes.split(","):
             try:
-                r = run_mode(args.config, mode, Path(tmp), args.timeout, args.tiles)
-            except RuntimeError as err:
+                r = run_mode(args.config, mode, Path(tmp), args.timeout, args.tiles,
+                             warmup_timeout_s=args.warmup_timeout_s)
+            except DemoFailed as err:
                 print(f"error: {err}", file=sys.stderr)
                 for f in sorted(Path(tmp).glob(f"{mode}_*.log")):
                     print(f"--- {f.name} (last lines)", file=sys.stderr)

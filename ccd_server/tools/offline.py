@@ -17,6 +17,7 @@ from wsn_common.world import World
 
 from ccd_server.mapping.baselines import LogOddsGrid
 from wsn_common.config import ScenarioConfig
+from wsn_common.errors import ConfigError
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, scenario_sensors
 from ccd_server.mapping.map_core import map_arrays
@@ -30,7 +31,7 @@ def build_map(
 ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """Arrays of the map file after ``rounds`` rounds, and timings in seconds."""
     if rounds < 1:
-        raise ValueError("rounds must be >= 1")
+        raise ConfigError("rounds must be >= 1")
     t0 = time.perf_counter()
     grid = Grid.from_config(cfg.area)
     sensors = scenario_sensors(cfg)

@@ -2,8 +2,8 @@
 
 zenoh-python 1.x has no asyncio API; callbacks run on Zenoh's own threads. ``AsyncInbox``
 buffers items under a lock in the callback and schedules **one** drain per burst on the event
-loop, handing the consumer a list: a ``call_soon_threadsafe`` per sample would cap throughput at
-~50k msg/s (``docs/ZENOH.md``).
+loop, handing the consumer a list: a ``call_soon_threadsafe`` per sample is about half as fast
+on this kind of machine (``docs/ZENOH.md``).
 """
 
 from __future__ import annotations

@@ -213,7 +213,7 @@ class MemoryBus:
     def queryable(self, key: str, handler: QueryHandler) -> _Decl:
         return self.network._declare(self.network._queryables, _Decl(self, key, handler))
 
-    def get(self, selector: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
+    def get(self, selector: str, timeout_s: float) -> list[tuple[str, bytes]]:
         if self.closed:
             return []
         return self.network._query(selector, timeout_s)

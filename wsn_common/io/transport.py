@@ -55,7 +55,7 @@ class Transport(Protocol):
         """Answer queries on ``key``: ``handler(key, parameters) -> (payload, is_json)`` or None."""
         ...
 
-    def get(self, selector: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
+    def get(self, selector: str, timeout_s: float) -> list[tuple[str, bytes]]:
         """Blocking query: the (key, payload) of each successful reply within ``timeout_s``."""
         ...
 

@@ -13,13 +13,17 @@ with an open callback subscriber hangs at exit.
 from __future__ import annotations
 
 import json
-import threading
+import re
 from collections.abc import Callable
 from typing import Any
 
 import zenoh
 
 from wsn_common.config import NetworkConfig
+from wsn_common.errors import TransportError
+from wsn_common.io.endpoints import check_endpoints
+
+_RUST_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?")  # " at /root/.cargo/.../tcp.rs:61."
 
 OCTET_STREAM = zenoh.Encoding.APPLICATION_OCTET_STREAM
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -53,6 +57,16 @@ def zenoh_config(
     return conf
 
 
+def _session_error(err: zenoh.ZError, listen: list[str], connect: list[str]) -> str:
+    """Zenoh's error as one line without Rust source paths, naming the endpoints."""
+    text = _RUST_SOURCE.sub("", str(err)).strip()
+    if "Address already in use" in text:
+        busy = [ep for ep in listen if ep in text] or listen
+        return f"cannot listen on {', '.join(busy)}: the address is already in use"
+    return (f"cannot open a Zenoh session (listen {listen}, connect {connect}): "
+            f"{' '.join(text.split())}")
+
+
 class Bus:
     """Publish, subscribe, query and liveliness over one Zenoh session."""
 
@@ -70,7 +84,15 @@ class Bus:
         connect: list[str] | None = None,
         mode: str = "peer",
     ) -> "Bus":
-        return cls(zenoh.open(zenoh_config(net, listen=listen, connect=connect, mode=mode)))
+        """Open a session; a malformed endpoint or a busy port raises ``TransportError``."""
+        lst = list(net.listen if listen is None else listen)
+        con = list(net.connect if connect is None else connect)
+        # Zenoh would retry a malformed connect endpoint forever
+        check_endpoints(lst, con, listen_what="listen endpoint", connect_what="connect endpoint")
+        try:
+            return cls(zenoh.open(zenoh_config(net, listen=lst, connect=con, mode=mode)))
+        except zenoh.ZError as err:
+            raise TransportError(_session_error(err, lst, con)) from None
 
     # ---- publishing --------------------------------------------------------------------------
     def publisher(self, key: str, *, command: bool = False, json_payload: bool = False):
@@ -128,8 +150,9 @@ class Bus:
         self._handles.append(q)
         return q
 
-    def get(self, selector: str, timeout_s: float = 2.0) -> list[tuple[str, bytes]]:
-        """Blocking query: the (key, payload) of each successful reply."""
+    def get(self, selector: str, timeout_s: float) -> list[tuple[str, bytes]]:
+        """Blocking query: the (key, payload) of each successful reply within ``timeout_s``
+        (callers pass ``network.query_timeout_s`` unless they poll on their own clock)."""
         out = []
         replies = self.session.get(selector, timeout=timeout_s,
                                    consolidation=zenoh.ConsolidationMode.NONE)

@@ -1,0 +1,136 @@
+"""The CCD's reading backlog, sans-IO: load shedding and accounting between transport and map.
+
+Theory of operation. The transport hands the map service bursts of ``(node_id, payload)``
+reading batches faster than the map may be able to apply them. ``ReadingBacklog`` queues them
+in arrival order and applies them to a ``MapCore`` in steps of about
+``max_readings_per_step`` readings, so the service can yield to its event loop (queries,
+expiry, navigation) between steps. Two bounds protect memory:
+
+- ``max_pending_readings`` (normal overload): beyond it the **oldest** batches are shed. Fresh
+  readings matter more than stale ones, and shedding in order lets the registry advance the
+  sequence numbers past them, so the readings shed are counted once, as ``dropped``.
+- the transport's hard bound on queued samples (the loop is not draining at all): the
+  **newest** batch is refused (``refuse``). Its sequence numbers cannot be taken into account
+  (older readings are still queued), so the gap it leaves is counted as ``lost`` as well.
+
+Accounting invariant (checked by tests): every reading pushed or refused, counted by its batch
+header, is at any moment either pending here or counted by the core as ``received`` (hence in
+exactly one of ``applied``, ``filtered``, ``rejected`` or ``dropped``)::
+
+    counters.readings_in == pending_readings + counters.readings_out
+
+``shutdown`` empties the backlog as ``dropped``, so after it nothing is unaccounted.
+"""
+
+from __future__ import annotations
+
+import collections
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from ccd_server.mapping.map_core import MapCore
+from wsn_common.protocol import peek_reading_count
+from wsn_common.regions import DirtyRegion
+
+Batch = tuple[str, bytes]
+"""One reading sample: the publishing node's id and the binary batch (``encode_readings``)."""
+
+
+@dataclass
+class BacklogCounters:
+    """Readings (by batch header) that entered and left the backlog, and what was shed."""
+
+    readings_in: int = 0    # pushed or refused
+    readings_out: int = 0   # counted by the core (applied, filtered, rejected or dropped)
+    batches_shed: int = 0   # oldest batches dropped beyond ``max_pending_readings`` or at shutdown
+    batches_refused: int = 0  # newest batches refused by the transport's hard bound
+
+
+def _count(payload: bytes) -> int:
+    return peek_reading_count(payload) or 0
+
+
+class ReadingBacklog:
+    """Batches waiting for a ``MapCore``, applied in bounded steps; see the module docstring.
+
+    Parameters
+    ----------
+    core
+        The map the batches are applied to (and the counters they end in).
+    max_pending_readings
+        Readings (by header) kept queued; beyond it the oldest batches are shed.
+    max_readings_per_step
+        A step takes whole batches until it holds at least this many readings (a batch is
+        never split, so a step takes at least one batch).
+    """
+
+    def __init__(self, core: MapCore, *, max_pending_readings: int, max_readings_per_step: int) -> None:
+        self.core = core
+        self.max_pending_readings = max_pending_readings
+        self.max_readings_per_step = max_readings_per_step
+        self.counters = BacklogCounters()
+        self._queue: collections.deque[Batch] = collections.deque()
+        self._queued_readings = 0
+
+    @property
+    def pending_batches(self) -> int:
+        return len(self._queue)
+
+    @property
+    def pending_readings(self) -> int:
+        """Readings (by header) queued and not yet counted by the core."""
+        return self._queued_readings
+
+    def push(self, batches: list[Batch]) -> None:
+        """A burst joins the queue in arrival order; the oldest batches beyond
+        ``max_pending_readings`` are shed (the newest batch is always kept)."""
+        for item in batches:
+            n = _count(item[1])
+            self._queue.append(item)
+            self._queued_readings += n
+            self.counters.readings_in += n
+        while self._queued_readings > self.max_pending_readings and len(self._queue) > 1:
+            self._shed_oldest()
+
+    def refuse(self, node_id: str, payload: bytes) -> None:
+        """A batch the transport could not even queue (newer than everything pending): dropped,
+        its sequence numbers not taken into account (the gap shows as ``lost`` later)."""
+        self.counters.readings_in += _count(payload)
+        self.counters.batches_refused += 1
+        self._through_core(lambda: self.core.drop_batch(node_id, payload, advance_seq=False))
+
+    def step(self) -> DirtyRegion:
+        """Apply the oldest batches, about ``max_readings_per_step`` readings; the map's change."""
+        head: list[Batch] = []
+        n = 0
+        while self._queue and n < self.max_readings_per_step:
+            item = self._queue.popleft()
+            head.append(item)
+            n += _count(item[1])
+        self._queued_readings -= n
+        return self._through_core(lambda: self.core.on_batches(head))
+
+    def shutdown(self, unread: Sequence[Batch] = ()) -> None:
+        """The service stops: ``unread`` (still in the transport's buffer) and everything
+        pending are counted as dropped, so no reading is left unaccounted."""
+        for item in unread:
+            self.counters.readings_in += _count(item[1])
+            self._queue.append(item)
+            self._queued_readings += _count(item[1])
+        while self._queue:
+            self._shed_oldest()
+
+    def _shed_oldest(self) -> None:
+        node_id, payload = self._queue.popleft()
+        self._queued_readings -= _count(payload)
+        self.counters.batches_shed += 1
+        self._through_core(lambda: self.core.drop_batch(node_id, payload))
+
+    def _through_core(self, fn):
+        before = self.core.counters.received
+        out = fn()
+        self.counters.readings_out += self.core.counters.received - before
+        return out
+
+
+__all__ = ["Batch", "BacklogCounters", "ReadingBacklog"]

@@ -1,0 +1,169 @@
+"""The shell around one ``MapCore``: readings, placements and node liveliness in (asyncio).
+
+Both the whole-map service (``map_service.MapService``) and a tiled CCD's worker
+(``tile_worker.TileWorkerService``) own a ``MapCore`` and feed it the same way; they differ
+only in which keys they read and what they serve. ``MapCoreFeed`` is that common intake:
+
+- reading samples go from the transport thread into a bounded ``AsyncInbox``, and from its
+  drain into a ``ReadingBacklog`` (load shedding and accounting, sans-IO), which is applied
+  in bounded steps with a yield to the loop between them;
+- placements (``sensors/*``, published or asked for) and node liveliness go through a second
+  inbox as ``feed_messages`` dataclasses; a subclass handles its own extra messages first;
+- stale evidence is expired every ``ccd.expire_interval_s``.
+
+Every state change happens on the event loop; blocking queries run in the executor.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import logging
+import time
+
+import numpy as np
+
+from ccd_server.mapping.backlog import Batch, ReadingBacklog
+from ccd_server.mapping.map_core import MapCore
+from ccd_server.service.feed_messages import NodeLiveliness, PlacementsArrived
+from ccd_server.service.map_feed import MapFeed
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import MessageError
+from wsn_common.io.inbox import AsyncInbox
+from wsn_common.io.transport import Transport
+from wsn_common.protocol import CcdStatus, Keys, SensorAnnouncement, peek_reading_count
+from wsn_common.regions import DirtyRegion
+
+log = logging.getLogger("ccd_server.service")
+
+
+class MapCoreFeed(MapFeed):
+    """Readings and placements into ``core``; a subclass's ``start`` calls this one first and
+    then declares its own keys, subscribing its readings key to ``_on_readings_sample``."""
+
+    def __init__(self, cfg: ScenarioConfig, bus: Transport, core: MapCore) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.bus = bus
+        self.keys = Keys(cfg.network.prefix)
+        self.core = core
+        self.backlog = ReadingBacklog(core, max_pending_readings=cfg.ccd.max_pending_readings,
+                                      max_readings_per_step=cfg.ccd.max_readings_per_step)
+        self._readings: AsyncInbox | None = None
+        self._control: AsyncInbox | None = None
+        self._refused: collections.deque[Batch] = collections.deque()  # appended on the transport thread
+        self._arrived_readings = 0  # by header, counted on the transport thread
+        self._step_scheduled = False
+
+    # ---- start-up and shutdown ---------------------------------------------------------------------
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._readings = AsyncInbox(self._loop, self.accept_burst, max_items=self.cfg.ccd.max_pending_batches,
+                                    on_overflow=self._refused.append)
+        self._control = AsyncInbox(self._loop, self._on_control)
+        k = self.keys
+        self.bus.subscribe(k.sensors_all, lambda key, payload: self._control.push(PlacementsArrived(payload)))
+        self.bus.liveliness_subscribe(
+            k.nodes_all, lambda key, alive: self._control.push(NodeLiveliness(k.last_segment(key), alive)))
+        self._tasks.append(asyncio.create_task(self._expire_loop(), name="expire"))
+        # a CCD that starts after the nodes learns their placements by asking
+        self._spawn(self._ask_placements, k.sensors_all)
+
+    async def stop(self) -> None:
+        """Stop the loops; readings still queued are counted as dropped (none go unaccounted)."""
+        await self._stop_tasks()
+        unread = self._readings.close() if self._readings is not None else []
+        if self._control is not None:
+            self._control.close()
+        self._take_refused()
+        self.backlog.shutdown(unread)
+
+    # ---- what the navigation service reads --------------------------------------------------------
+    @property
+    def grid(self):
+        return self.core.grid
+
+    @property
+    def version(self) -> int:
+        return self.core.version
+
+    def sets(self, region: DirtyRegion):
+        return self.core.map.sets(region)
+
+    def set_robot_discs(self, discs: np.ndarray) -> None:
+        self.core.set_robot_discs(discs)
+
+    def status(self) -> CcdStatus:
+        return self.core.status(pending=self.pending_readings(), robots=self.robot_ids())
+
+    def pending_readings(self) -> int:
+        """Readings (by header) that arrived and are not yet counted by the core."""
+        return max(0, self._arrived_readings - self.backlog.counters.readings_out)
+
+    # ---- readings ----------------------------------------------------------------------------------
+    def _on_readings_sample(self, key: str, payload: bytes) -> None:
+        """Transport thread: queue the batch (one subscriber, one thread: the counter is safe)."""
+        self._arrived_readings += peek_reading_count(payload) or 0
+        self._readings.push((self.keys.last_segment(key), payload))
+
+    def accept_burst(self, batches: list[Batch]) -> None:
+        """On the loop: a burst of ``(node_id, payload)`` batches as drained from the transport.
+        It joins the backlog (shedding the oldest under overload) and one step is applied now
+        unless steps are already scheduled."""
+        self.backlog.push(batches)
+        if not self._step_scheduled:
+            self._apply_step()
+
+    def _apply_step(self) -> None:
+        """One bounded step of the backlog, then yield to the loop (queries, expiry, navigation)
+        and continue, so a large backlog never stalls the service."""
+        self._step_scheduled = False
+        self._take_refused()
+        dirty = self.backlog.step()
+        if self.backlog.pending_batches:
+            self._step_scheduled = True
+            self._loop.call_soon(self._apply_step)
+        self._changed(dirty)
+
+    def _take_refused(self) -> None:
+        """Batches the inbox refused at its hard bound (``ccd.max_pending_batches``) are counted."""
+        while self._refused:
+            self.backlog.refuse(*self._refused.popleft())
+
+    # ---- control messages (on the loop) ------------------------------------------------------------
+    def _on_control(self, items: list) -> None:
+        for msg in items:
+            self._handle(msg)
+
+    def _handle(self, msg: object) -> None:
+        """One control message; a subclass handles its own types and passes the rest here."""
+        if isinstance(msg, PlacementsArrived):
+            try:
+                self.core.on_announcement(SensorAnnouncement.from_bytes(msg.payload))
+            except MessageError as err:
+                log.warning("ignored a malformed sensor announcement: %s", err)
+        elif isinstance(msg, NodeLiveliness):
+            if msg.alive:
+                self.core.on_node_alive(msg.node_id)
+                self._spawn(self._ask_placements, self.keys.sensors(msg.node_id))
+            else:
+                self._changed(self.core.on_node_dead(msg.node_id))
+        else:
+            log.error("no handler for control message %r", msg)
+
+    def _ask_placements(self, selector: str) -> None:
+        """Executor: a CCD that starts after the nodes (or a node that just appeared) is asked."""
+        for _key, payload in self.bus.get(selector, self.cfg.network.query_timeout_s):
+            self._control.push(PlacementsArrived(payload))
+
+    async def _expire_loop(self) -> None:
+        period = self.cfg.ccd.expire_interval_s
+        while True:
+            await asyncio.sleep(period)
+            self._changed(self.core.expire(time.time()))
+
+    def _status_bytes(self) -> bytes:
+        return self.status().to_bytes()
+
+
+__all__ = ["MapCoreFeed"]

@@ -1,0 +1,86 @@
+"""One worker of a tiled CCD: its tile's readings into a tile ``MapCore``, sums out (asyncio shell).
+
+``ccd-server tile-worker`` runs one per tile (``coordinator`` explains the tiled CCD). The
+worker takes readings from ``tiles/{tile}/readings/*``, sends the fixed-point sums of what
+changed on ``ccd/tiles/{tile}/sums`` (global coordinates) and its counters on
+``ccd/tiles/{tile}/status`` every ``ccd.tile_publish_interval_s``, answers both keys as
+queryables (the coordinator's snapshot on a worker's start), learns the robots from the
+coordinator's ``ccd/robot_discs``, and declares its liveliness token last, so whoever sees it
+can already ask.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+import numpy as np
+
+from ccd_server.mapping.map_core import MapCore
+from ccd_server.service.core_feed import MapCoreFeed
+from ccd_server.service.feed_messages import RobotDiscsArrived
+from wsn_common.config import ScenarioConfig
+from wsn_common.errors import MessageError
+from wsn_common.io.transport import Transport
+from wsn_common.protocol import RobotDiscs, encode_tile_sums
+from wsn_common.regions import DirtyRegion
+from wsn_common.tiling import Tile
+
+log = logging.getLogger("ccd_server.service")
+
+
+class TileWorkerService(MapCoreFeed):
+    """One tile of the map (no baseline); its sums and status go to the coordinator."""
+
+    def __init__(self, cfg: ScenarioConfig, bus: Transport, tile: Tile) -> None:
+        super().__init__(cfg, bus, MapCore(cfg, with_baselines=False, tile=tile))
+        self.tile = tile
+        self._status_pub = None
+
+    async def start(self) -> None:
+        await super().start()
+        k, tid = self.keys, self.tile.id
+        self._update_pub = self.bus.publisher(k.tile_sums(tid))
+        self._status_pub = self.bus.publisher(k.tile_status(tid), json_payload=True)
+        self.bus.subscribe(k.tile_readings_all(tid), self._on_readings_sample)
+        self.bus.subscribe(k.ccd_robot_discs, lambda key, payload: self._control.push(RobotDiscsArrived(payload)))
+        self.bus.queryable(k.tile_sums(tid), lambda key, params: (self._in_loop(self._all_sums), False))
+        self.bus.queryable(k.tile_status(tid), lambda key, params: (self._in_loop(self._status_bytes), True))
+        self.bus.token(k.tile_worker(tid))  # after the queryables: whoever sees it can ask
+        self._tasks.append(asyncio.create_task(self._publish_sums_loop(), name="updates"))
+        log.info("map service up: %d sensors configured, raster %s, tile %s %s (%d sensors reach it)",
+                 len(self.core.sensors), self.core.grid.shape, tid, self.tile.region.as_list(),
+                 int(self.core.in_tile.sum()))
+
+    def _handle(self, msg: object) -> None:
+        if isinstance(msg, RobotDiscsArrived):
+            try:
+                discs = RobotDiscs.from_bytes(msg.payload)
+            except MessageError as err:
+                log.warning("ignored malformed robot discs: %s", err)
+                return
+            self.core.set_robot_discs(np.asarray(discs.discs, dtype=np.float64).reshape(-1, 3))
+        else:
+            super()._handle(msg)
+
+    async def _publish_sums_loop(self) -> None:
+        """The sums of what changed (global coordinates) and the worker's status, every
+        ``ccd.tile_publish_interval_s``; the first round sends the whole tile."""
+        period = self.cfg.ccd.tile_publish_interval_s
+        self._pending_update = DirtyRegion.full(self.core.map.shape)
+        while True:
+            region, self._pending_update = self._pending_update, DirtyRegion.none()
+            if not region.is_empty:
+                self._update_pub.put(self._sums_bytes(region))
+            self._status_pub.put(self._status_bytes())
+            await asyncio.sleep(period)
+
+    def _sums_bytes(self, local: DirtyRegion) -> bytes:
+        m, o = self.core.map, self.tile.region
+        return encode_tile_sums(m.version, m.scale, local.shifted(o.row0, o.col0).as_list(), m.sums(local))
+
+    def _all_sums(self) -> bytes:
+        return self._sums_bytes(DirtyRegion.full(self.core.map.shape))
+
+
+__all__ = ["TileWorkerService"]

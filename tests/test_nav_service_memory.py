@@ -1,0 +1,71 @@
+"""The navigation service over ``MemoryNetwork``: a pose and a goal in, a plan out."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from ccd_server.service.map_service import MapService
+from ccd_server.service.nav_service import NavService
+from wsn_common.io.memory_bus import MemoryNetwork
+from wsn_common.protocol import Goal, Keys, PathMsg, Pose
+
+from conftest import wait_for
+from memory_ccd import PlayedNode
+from test_map_service import small_cfg
+
+KEYS = Keys()
+
+
+@pytest.fixture
+async def ccd():
+    network = MemoryNetwork()
+    cfg = small_cfg()
+    maps = MapService(cfg, network.bus())
+    await maps.start()
+    nav = NavService(cfg, maps.bus, maps)
+    await nav.start()
+    node = PlayedNode(cfg, network)
+    node.start()
+    await wait_for(lambda: maps.status().sensors_alive == 64, what="placements accepted")
+    now = time.time()
+    for k in range(10):  # no echo anywhere: the whole area is seen free
+        node.put(node.round(now + 0.05 * k, range_m=np.nan))
+    network.settle()
+    await wait_for(lambda: maps.status().readings_applied == 640, what="map warm-up")
+    robot = network.bus()
+    plans: list[PathMsg] = []
+    robot.subscribe(KEYS.robot_path("r1"), lambda key, p: plans.append(PathMsg.from_bytes(p)))
+    yield maps, nav, robot, plans
+    await nav.stop()
+    await maps.stop()
+    network.close()
+
+
+async def test_a_pose_and_a_goal_give_a_plan_to_the_goal(ccd):
+    maps, nav, robot, plans = ccd
+    robot.put(KEYS.robot_pose("r1"), Pose(x=0.125, y=0.125, stamp=time.time()).to_bytes(), command=True)
+    robot.put(KEYS.robot_goal("r1"), Goal(x=0.875, y=0.875).to_bytes(), command=True)
+    await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=5.0, what="a plan")
+    plan = next(p for p in plans if p.waypoints)
+    assert plan.reason == "new_goal" and plan.cost > 0
+    assert np.hypot(plan.waypoints[-1][0] - 0.875, plan.waypoints[-1][1] - 0.875) < 0.05
+    assert maps.status().robots == ["r1"]  # the map service reports the navigator's robots
+    assert maps.core.robot_discs.shape[0] == 1  # and its echo filter knows the robot
+
+
+async def test_a_goal_off_the_map_is_refused_with_an_empty_plan(ccd):
+    maps, nav, robot, plans = ccd
+    robot.put(KEYS.robot_pose("r1"), Pose(x=0.125, y=0.125, stamp=time.time()).to_bytes(), command=True)
+    robot.put(KEYS.robot_goal("r1"), Goal(x=5.0, y=5.0).to_bytes(), command=True)
+    await wait_for(lambda: plans, timeout_s=5.0, what="an answer")
+    assert plans[0].reason == "no_path" and plans[0].waypoints == []
+
+
+async def test_a_malformed_goal_is_counted_and_ignored(ccd):
+    maps, nav, robot, plans = ccd
+    robot.put(KEYS.robot_goal("r1"), b"{not json", command=True)
+    await wait_for(lambda: nav.malformed == 1, what="the malformed goal counted")
+    assert plans == []

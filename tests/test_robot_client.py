@@ -1,0 +1,210 @@
+"""RobotClient, the robot shell, over the in-memory transport with a fake CCD.
+
+The fake CCD is the test itself: it listens for the robot's goal and poses and publishes
+``PathMsg`` on the robot's path key, as the real navigation service does.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from robot_client.ccd_navigation import CcdNavigation
+from robot_client.client import RobotClient, RunResult
+from robot_client.follower import FollowerStatus
+from robot_client.local_only import LocalOnlyNavigation
+from wsn_common.config import config_from_dict
+from wsn_common.io.memory_bus import MemoryNetwork
+from wsn_common.protocol import Goal, Keys, PathMsg, PlanReason, Pose, WorldCommand
+
+from conftest import wait_for_sync
+
+# 1 m x 1 m, 16 cells of 0.25 m, no obstacles; quick goal re-sends and a short stale rule
+SCENARIO = {
+    "name": "robot",
+    "area": {"width_m": 1.0, "height_m": 1.0, "cell_m": 0.25, "resolution_m": 0.025},
+    "world": {"obstacles": []},
+    "robot": {"goal_resend_s": 0.05, "stale_plan_s": 0.3},
+}
+
+
+class FakeCcd:
+    """Hears the robot's goals and poses; publishes plans on its path key."""
+
+    def __init__(self, network: MemoryNetwork, keys: Keys, robot_id: str = "r1") -> None:
+        self.bus = network.bus()
+        self.keys = keys
+        self.robot_id = robot_id
+        self.goals: list[Goal] = []
+        self.poses: list[Pose] = []
+        self.bus.subscribe(keys.robot_goal(robot_id), lambda k, p: self.goals.append(Goal.from_bytes(p)))
+        self.bus.subscribe(keys.robot_pose(robot_id), lambda k, p: self.poses.append(Pose.from_bytes(p)))
+        self.path = self.bus.publisher(keys.robot_path(robot_id))
+
+    def plan(self, plan_id: int, waypoints, reason=PlanReason.NEW_GOAL) -> None:
+        msg = PathMsg(plan_id=plan_id, map_version=1, waypoints=waypoints,
+                      cost=1.0, reason=reason, stamp=time.time(),
+                      detail="unreachable" if reason == PlanReason.NO_PATH else None)
+        self.path.put(msg.to_bytes())
+
+
+@pytest.fixture
+def cfg():
+    return config_from_dict(SCENARIO)
+
+
+@pytest.fixture
+def network():
+    net = MemoryNetwork()
+    yield net
+    net.close()
+
+
+@pytest.fixture
+def keys(cfg):
+    return Keys(cfg.network.prefix)
+
+
+class Running:
+    """A robot's drive loop on its own thread, as the CLI runs it on the main one."""
+
+    def __init__(self, client: RobotClient, **run_kw) -> None:
+        self.client = client
+        self.stop = threading.Event()
+        self.result: RunResult | None = None
+        client.start()
+        self.thread = threading.Thread(target=self._run, kwargs=run_kw, daemon=True)
+        self.thread.start()
+
+    def _run(self, **kw) -> None:
+        self.result = self.client.run(self.stop, **kw)
+
+    def join(self, timeout_s: float = 10.0) -> RunResult:
+        self.thread.join(timeout_s)
+        assert not self.thread.is_alive(), "the drive loop did not end"
+        assert self.result is not None
+        return self.result
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(5.0)
+
+
+@pytest.fixture
+def running():
+    started: list[Running] = []
+
+    def start(client: RobotClient, **kw) -> Running:
+        r = Running(client, **kw)
+        started.append(r)
+        return r
+    yield start
+    for r in started:
+        r.close()
+
+
+def test_the_robot_sends_its_goal_until_a_plan_comes_then_follows_it_and_arrives(cfg, network, keys, running):
+    ccd = FakeCcd(network, keys)
+    goal = Goal(x=0.625, y=0.125)
+    robot = running(RobotClient(cfg, network.bus(), "r1", goal, (0.125, 0.125)), duration_s=10)
+    assert isinstance(robot.client.navigation, CcdNavigation)
+    wait_for_sync(lambda: len(ccd.goals) >= 4, timeout_s=3, what="the goal re-sent")
+    assert all(g == goal for g in ccd.goals)
+    assert ccd.poses and ccd.poses[0].x == pytest.approx(0.125)  # at rest at its start
+    ccd.plan(1, [(0.125, 0.125), (0.375, 0.125), (0.625, 0.125)])
+    wait_for_sync(lambda: robot.client.follower.plan_id == 1, timeout_s=3, what="the plan taken")
+    network.settle()
+    n_goals = len(ccd.goals)
+    while robot.thread.is_alive():  # the CCD's periodic re-send keeps the plan valid
+        ccd.plan(1, [(0.125, 0.125), (0.375, 0.125), (0.625, 0.125)], PlanReason.REFRESH)
+        time.sleep(0.1)
+    res = robot.join()
+    network.settle()
+    assert len(ccd.goals) == n_goals  # no goal once a plan came
+    assert res.arrived and res.status == FollowerStatus.ARRIVED and res.mode == "global"
+    x, y = res.trajectory[-1][1:3]
+    assert abs(x - 0.625) <= cfg.robot.waypoint_tolerance_m + 1e-9 and abs(y - 0.125) < 1e-6
+    assert res.cells_visited == [13, 14, 15]  # the bottom row, left to right
+    assert [p[1:4] for p in res.plans] == [[1, "new_goal", 3]]  # refreshes are not new plans
+    assert res.distance_m == pytest.approx(0.5, abs=0.05)
+    assert ccd.poses[-1].x == pytest.approx(x, abs=1e-4)  # its poses went out (trajectory rounds to 0.1 mm)
+
+
+def test_without_fresh_plans_the_robot_stops(cfg, network, keys, running):
+    ccd = FakeCcd(network, keys)
+    robot = running(RobotClient(cfg, network.bus(), "r1", Goal(cell=4), (0.125, 0.125)), duration_s=10)
+    wait_for_sync(lambda: ccd.goals, timeout_s=3, what="the goal")
+    ccd.plan(1, [(0.125, 0.125), (0.875, 0.125)])  # once, never refreshed
+    wait_for_sync(lambda: robot.client.follower.status == FollowerStatus.STOPPED_STALE, timeout_s=3,
+                  what="the stale rule")
+    time.sleep(0.5)  # braking done
+    robot.stop.set()
+    res = robot.join()
+    assert not res.arrived and res.status == FollowerStatus.STOPPED_STALE
+    xs = np.array([p[1] for p in res.trajectory])
+    assert 0.125 < xs[-1] < 0.875  # it set off, then stopped short of the goal
+    assert np.ptp(xs[-5:]) < 1e-9  # at rest
+
+
+def test_a_malformed_path_message_is_ignored_and_logged(cfg, network, keys, running, caplog):
+    ccd = FakeCcd(network, keys)
+    with caplog.at_level(logging.WARNING, logger="robot_client"):
+        robot = running(RobotClient(cfg, network.bus(), "r1", Goal(x=0.375, y=0.125), (0.125, 0.125)),
+                        duration_s=10)
+        wait_for_sync(lambda: ccd.goals, timeout_s=3, what="the goal")
+        ccd.path.put(b"not json")
+        ccd.path.put(b'{"plan_id": 1, "map_version": 0, "waypoints": [[0.1, 0.1]],'
+                     b' "cost": 0, "reason": "because", "stamp": 0}')
+        ccd.path.put(b'{"plan_id": 2, "map_version": 0, "waypoints": [[0.1]],'
+                     b' "cost": 0, "reason": "new_goal", "stamp": 0}')  # a point with one coordinate
+        wait_for_sync(lambda: caplog.text.count("ignored malformed message") == 3, timeout_s=3,
+                      what="three warnings")
+    assert robot.client.follower.plan_id is None
+    n = len(ccd.goals)
+    wait_for_sync(lambda: len(ccd.goals) > n, timeout_s=3, what="the goal still re-sent")
+    ccd.plan(3, [(0.125, 0.125), (0.375, 0.125)])
+    while robot.thread.is_alive():
+        ccd.plan(3, [(0.125, 0.125), (0.375, 0.125)], PlanReason.REFRESH)
+        time.sleep(0.1)
+    res = robot.join()
+    assert res.arrived and [p[1] for p in res.plans] == [3]
+
+
+def test_a_no_path_plan_stops_the_robot(cfg, network, keys, running):
+    ccd = FakeCcd(network, keys)
+    robot = running(RobotClient(cfg, network.bus(), "r1", Goal(x=0.875, y=0.125), (0.125, 0.125)),
+                    duration_s=10)
+    wait_for_sync(lambda: ccd.goals, timeout_s=3, what="the goal")
+    ccd.plan(1, [], PlanReason.NO_PATH)
+    wait_for_sync(lambda: robot.client.follower.plan_id == 1, timeout_s=3, what="the plan taken")
+    robot.stop.set()
+    res = robot.join()
+    assert res.status == FollowerStatus.STOPPED_NO_PATH and not res.arrived
+    assert res.plans[0][1:4] == [1, "no_path", 0]
+
+
+def test_the_local_only_robot_plans_alone_and_applies_world_commands(cfg, network, keys, running):
+    ccd = FakeCcd(network, keys)
+    operator = network.bus()
+    client = RobotClient(cfg, network.bus(), "r1", Goal(x=0.875, y=0.125), (0.125, 0.125),
+                         local_only=True, epoch=time.time())
+    nav = client.navigation
+    assert isinstance(nav, LocalOnlyNavigation)
+    robot = running(client, duration_s=15)
+    wait_for_sync(lambda: client.result.plans, timeout_s=5, what="its first own plan")
+    # a wall across the bottom row, ahead of it: it must see it and go round
+    wall = WorldCommand(op="add", id="wall", shape={"type": "rect", "min": [0.45, 0.0], "max": [0.5, 0.55]})
+    operator.put(keys.world_commands, wall.to_bytes())
+    operator.put(keys.world_commands, b'{"op": "remove"}')  # malformed: logged, dropped
+    res = robot.join(20)
+    assert nav.commands_applied == 1 and nav.world.active_ids == ["wall"]
+    assert res.arrived and res.mode == "local_only"
+    assert len(res.plans) >= 2 and {p[2] for p in res.plans} == {PlanReason.LOCAL_REPLAN}
+    assert max(p[2] for p in res.trajectory) > 0.55  # round the wall's top end
+    assert ccd.goals == []  # it never asks the CCD
+    network.settle()
+    assert ccd.poses  # but publishes its poses

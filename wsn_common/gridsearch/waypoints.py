@@ -1,0 +1,149 @@
+"""Waypoints: the few points of a raster path a robot steers between.
+
+Theory of operation: the raster path is cut at its turning points, then turning points are
+dropped greedily (string pulling) from the current anchor a: turning point ``t_k`` is dropped
+when the straight segment from a to ``t_{k+1}`` (i) has a supercover (every raster point the
+segment touches, both points at an exact corner crossing) with no lethal point and (ii) costs at
+most ``(1 + cost_tolerance)`` times the raster path from a to ``t_{k+1}``, where the segment's
+cost is its Euclidean length times the mean weight of its supercover points. The tolerance
+comes from ``cfg.planner.waypoint_cost_tolerance``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from wsn_common.config import PlannerConfig
+from wsn_common.gridsearch.edges import edge_cost
+from wsn_common.gridsearch.plans import Plan
+from wsn_common.gridsearch.raster import writable
+
+DEFAULT_COST_TOLERANCE: float = PlannerConfig.model_fields["waypoint_cost_tolerance"].default
+"""``cfg.planner.waypoint_cost_tolerance``'s default, for callers without a config."""
+
+
+@njit(cache=True)
+def _segment(r0, c0, r1, c1, w, lethal, cols):
+    """Supercover walk from point (r0, c0) to (r1, c1): (touches a lethal point, mean weight)."""
+    nr = abs(r1 - r0)
+    nc = abs(c1 - c0)
+    sr = 1 if r1 > r0 else -1
+    sc = 1 if c1 > c0 else -1
+    r = r0
+    c = c0
+    total = w[r * cols + c]
+    count = 1
+    if lethal[r * cols + c]:
+        return True, 0.0
+    ir = 0
+    ic = 0
+    while ir < nr or ic < nc:
+        dec = (1 + 2 * ic) * nr - (1 + 2 * ir) * nc
+        if dec == 0:  # exactly through a corner: both side points are touched
+            a = (r + sr) * cols + c
+            b = r * cols + c + sc
+            if lethal[a] or lethal[b]:
+                return True, 0.0
+            total += w[a] + w[b]
+            count += 2
+            r += sr
+            c += sc
+            ir += 1
+            ic += 1
+        elif dec < 0:
+            c += sc
+            ic += 1
+        else:
+            r += sr
+            ir += 1
+        p = r * cols + c
+        if lethal[p]:
+            return True, 0.0
+        total += w[p]
+        count += 1
+    return False, total / count
+
+
+@njit(cache=True)
+def _waypoints(path_rc, w, lethal, cols, off, res, tol):
+    """Indices into ``path_rc`` of the kept waypoints (see the module docstring).
+
+    ``path_rc``: (k, 2) raster (row, col); point (r, c) is ``(r + off) * cols + c + off`` in the
+    flat ``w`` and ``lethal`` (off = 1 and cols = the padded width for the planner's state).
+    """
+    k = len(path_rc)
+    rr = np.empty(k, dtype=np.int64)
+    cc = np.empty(k, dtype=np.int64)
+    for i in range(k):
+        rr[i] = path_rc[i, 0] + off
+        cc[i] = path_rc[i, 1] + off
+    prefix = np.zeros(k)  # raster path cost from the start to each point
+    for i in range(1, k):
+        wa = w[rr[i - 1] * cols + cc[i - 1]]
+        wb = w[rr[i] * cols + cc[i]]
+        diagonal = rr[i] != rr[i - 1] and cc[i] != cc[i - 1]
+        prefix[i] = prefix[i - 1] + edge_cost(wa, wb, wa, wb, diagonal, res)  # a passable path
+    turns = np.empty(k, dtype=np.int64)
+    nt = 0
+    turns[nt] = 0
+    nt += 1
+    for i in range(1, k - 1):
+        if rr[i] - rr[i - 1] != rr[i + 1] - rr[i] or cc[i] - cc[i - 1] != cc[i + 1] - cc[i]:
+            turns[nt] = i
+            nt += 1
+    if k > 1:
+        turns[nt] = k - 1
+        nt += 1
+    keep = np.empty(nt, dtype=np.int64)
+    nk = 0
+    keep[nk] = 0
+    nk += 1
+    a = 0
+    t = 1
+    while t < nt - 1:
+        ia = turns[a]
+        ib = turns[t + 1]
+        hit, mean_w = _segment(rr[ia], cc[ia], rr[ib], cc[ib], w, lethal, cols)
+        length = res * np.sqrt(float((rr[ib] - rr[ia]) ** 2 + (cc[ib] - cc[ia]) ** 2))
+        if hit or length * mean_w > (1.0 + tol) * (prefix[ib] - prefix[ia]):
+            keep[nk] = turns[t]
+            nk += 1
+            a = t
+        t += 1
+    if nt > 1:
+        keep[nk] = turns[nt - 1]
+        nk += 1
+    return keep[:nk].copy()
+
+
+def waypoints(path_rc: np.ndarray, weight: np.ndarray, lethal: np.ndarray, resolution_m: float = 1.0,
+              cost_tolerance: float = DEFAULT_COST_TOLERANCE) -> np.ndarray:
+    """Turning points of a raster path kept by the shortcut rule (module docstring).
+
+    Parameters
+    ----------
+    path_rc : np.ndarray
+        (k, 2) int raster path, 8-connected, k >= 1.
+    weight, lethal : np.ndarray
+        The costs the path was planned on, shape (rows, cols).
+    resolution_m : float
+        Raster spacing, metres.
+    cost_tolerance : float
+        Allowed relative cost increase of a shortcut (``cfg.planner.waypoint_cost_tolerance``).
+
+    Returns
+    -------
+    np.ndarray
+        (m, 2) int64 rows of ``path_rc``, first the start, last the goal.
+    """
+    path_rc = np.ascontiguousarray(path_rc, dtype=np.int64)
+    keep = _waypoints(path_rc, writable(weight, np.float64).ravel(), writable(lethal, bool).ravel(),
+                      weight.shape[1], 0, float(resolution_m), float(cost_tolerance))
+    return path_rc[keep]
+
+
+def make_plan(path_rc, cost, expanded, w, lethal, cols, off, res, tol) -> Plan:
+    """Waypoints (``w``, ``lethal`` flat, point (r, c) at ``(r + off) * cols + c + off``) and the Plan."""
+    keep = _waypoints(path_rc, w, lethal, cols, off, res, tol)
+    return Plan(path_rc=path_rc, cost=float(cost), waypoints_rc=path_rc[keep], expanded=int(expanded))
