@@ -28,10 +28,12 @@ $(BENCH_STAMP): $(STAMP)
 
 venv: $(STAMP)
 
+# make demo SECURE=1: the same demo over TLS with access control (a temporary identity folder)
 demo: $(STAMP)
-	$(PY) -m ccd_server.tools.demo --config configs/paper_dynamic.toml --out $(OUT)/demo
+	$(PY) -m ccd_server.tools.demo --config configs/paper_dynamic.toml --out $(OUT)/demo $(if $(SECURE),--secure)
 
 test: $(STAMP)
+	.ci/ensure_chromium
 	$(PY) -m mypy
 	$(PY) -m pytest -q
 

@@ -33,9 +33,10 @@ from wsn_common.io.cli import (
     add_common_options,
     load_scenario,
     make_parser,
-    network_overrides,
     run_cli,
+    session_spec,
 )
+from wsn_common.security import CCD_IDENTITY
 from wsn_common.io.endpoints import concrete_endpoint
 from wsn_common.errors import ConfigError
 from wsn_common.geometry import Grid
@@ -93,14 +94,15 @@ async def _serve(cfg, args) -> int:
     from wsn_common.io.zenoh_bus import Bus
     from ccd_server.service.map_service import MapService
 
-    listen, connect = network_overrides(cfg, args)
+    spec = session_spec(cfg, args, CCD_IDENTITY)  # --secure: the CCD is the router with the ACL
+    listen, connect = spec.listen, spec.connect
     tiles = args.tiles or cfg.ccd.tiles
     layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
     stop = _stop_on_signals()
     if layout is not None:
         listen = [concrete_endpoint(ep) for ep in listen]  # the workers connect to it
     # open first: a busy port is reported at once, not after the kernels compiled
-    bus = Bus.open(cfg.network, listen=listen, connect=connect)
+    bus = Bus.open(cfg.network, listen=listen, connect=connect, overlays=spec.overlays, secure=spec.secure)
     pool = None
     try:
         t0 = time.monotonic()
@@ -115,7 +117,8 @@ async def _serve(cfg, args) -> int:
             from ccd_server.service.worker_pool import WorkerPool
 
             maps = TiledMapService(cfg, bus, layout)
-            pool = WorkerPool(cfg, layout, listen + connect, log_level=args.log_level)
+            pool = WorkerPool(cfg, layout, listen + connect, log_level=args.log_level,
+                              session_options=spec.child_options)
         await maps.start()
         if pool is not None:
             pool.start()
@@ -166,9 +169,9 @@ async def _serve_tile(cfg, args) -> int:
     if not tiles:
         raise ConfigError("tile-worker needs --tiles COLSxROWS (or ccd.tiles)")
     tile = TileLayout.of(Grid.from_config(cfg.area), tiles).tile(args.tile)
-    listen, connect = network_overrides(cfg, args)
+    spec = session_spec(cfg, args, CCD_IDENTITY, client_of_ccd=True)
     stop = _stop_on_signals()
-    bus = Bus.open(cfg.network, listen=listen, connect=connect)  # first: a bad endpoint fails fast
+    bus = spec.open(cfg.network)  # first: a bad endpoint fails fast
     try:
         compile_kernels(cfg)
         maps = TileWorkerService(cfg, bus, tile)
@@ -207,6 +210,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--png", default=None, metavar="FILE.png",
                    help="also draw the fuzzy map and the occupancy grid")
     b.set_defaults(func=cmd_build_map)
+    from ccd_server.tools.calibrate import register as register_calibrate
+
+    register_calibrate(sub)  # ccd-server calibrate: sweep the safe threshold (tools/calibrate.py)
+    from ccd_server.tools.secure_init import register as register_secure
+
+    register_secure(sub)  # ccd-server secure init: CA, identities, Zenoh configs (tools/secure_init.py)
     r = add_command(sub, "run", "run the live CCD service")
     add_common_options(r)
     r.add_argument("--no-nav", action="store_true", help="map only, no robot navigation")
@@ -222,6 +231,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--tile", required=True, help="which tile, e.g. r0c1")
     w.add_argument("--parent-pid", type=int, default=None, help="stop when this process is gone")
     w.set_defaults(func=cmd_tile_worker)
+    from ccd_server.viewer.cli import add_commands as add_viewer_commands
+
+    add_viewer_commands(sub)  # view, replay
     return ap
 
 

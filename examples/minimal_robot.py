@@ -27,6 +27,7 @@ ap.add_argument("--prefix", default="wsn")
 ap.add_argument("--duration", type=float, default=60.0, help="give up after this many seconds")
 ap.add_argument("--speed", type=float, default=0.3, help="m/s")
 ap.add_argument("--stale-s", type=float, default=1.0, help="stop without plan messages this long")
+ap.add_argument("--zenoh-config", default=None, help="Zenoh config file (secure init: DIR/robot-ID/zenoh.json5)")
 args = ap.parse_args()
 try:
     x, y = (float(v) for v in args.start.split(","))
@@ -35,32 +36,31 @@ try:
 except ValueError:
     ap.error(f"--start {args.start!r} / --goal {args.goal!r}: expected x,y (metres) or a cell ID")
 
-conf = zenoh.Config()  # peer, no multicast, gossip on, listen on loopback, connect to the CCD
-conf.insert_json5("mode", '"peer"')
-conf.insert_json5("scouting/multicast/enabled", "false")
-conf.insert_json5("scouting/gossip/enabled", "true")
-conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
-try:
+try:  # secured: --zenoh-config DIR/robot-ID/zenoh.json5 (secure init) is that identity, a CCD client
+    conf = zenoh.Config.from_file(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+    for key, value in [] if args.zenoh_config else [("mode", '"peer"'), ("scouting/multicast/enabled", "false"),
+                                                    ("scouting/gossip/enabled", "true"), ("listen/endpoints", '["tcp/127.0.0.1:0"]')]:
+        conf.insert_json5(key, value)  # not secured: peer, no multicast, gossip on, listen on loopback
     conf.insert_json5("connect/endpoints", json.dumps(args.connect))
     session = zenoh.open(conf)
 except zenoh.ZError as err:  # a malformed endpoint: one line, without Zenoh's Rust source paths
     print("error:", re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(err)), file=sys.stderr)
     raise SystemExit(2) from None
 base, lock = f"{args.prefix}/robots/{args.robot_id}", threading.Lock()
-plan = {"id": None, "wps": [], "k": 0, "heard": -math.inf}  # the current plan and its progress
+plan = {"id": None, "ep": None, "wps": [], "k": 0, "heard": -math.inf}  # current plan, progress
 
 
 def on_path(sample: zenoh.Sample) -> None:  # runs on a Zenoh thread
     try:
         msg = json.loads(sample.payload.to_bytes())
-        pid, wps = int(msg["plan_id"]), [(float(p[0]), float(p[1])) for p in msg["waypoints"]]
+        pid, ep, wps = int(msg["plan_id"]), msg.get("ccd_epoch"), [(float(p[0]), float(p[1])) for p in msg["waypoints"]]
     except (ValueError, KeyError, TypeError, IndexError):
         return  # malformed: ignore
     with lock:
-        if plan["id"] is not None and pid < plan["id"]:
-            return  # late: an older plan
-        if pid != plan["id"]:  # a new plan; waypoint 0 is where the CCD saw us: head for 1
-            plan.update(id=pid, wps=wps, k=min(1, len(wps) - 1) if wps else 0)
+        if plan["id"] is not None and ep == plan["ep"] and pid < plan["id"]:
+            return  # late: an older plan of the same CCD (plan ids grow within one CCD epoch)
+        if (pid, ep) != (plan["id"], plan["ep"]):  # new plan; waypoint 0 is where the CCD saw us
+            plan.update(id=pid, ep=ep, wps=wps, k=min(1, len(wps) - 1) if wps else 0)
             print(f"plan {pid} ({msg.get('reason')}): {len(wps)} waypoints", flush=True)
         plan["heard"] = time.time()  # the same id again is a keep-alive
 

@@ -1,9 +1,18 @@
 """The CCD-following navigation source: send the goal, take the CCD's plans.
 
 Plans arrive on a transport thread (``{prefix}/robots/{id}/path``) and are only queued there,
-undecoded; the drive loop's thread decodes them, so a malformed message is logged and dropped
-without touching the loop. The goal is re-sent every ``robot.goal_resend_s`` until a first plan
-arrives, so the start order of CCD and robot does not matter.
+undecoded, with the CCD liveliness tokens (``{prefix}/ccd/alive/{epoch}``); the drive loop's
+thread decodes them, so a malformed message is logged and dropped without touching the loop.
+The goal is re-sent every ``robot.goal_resend_s`` until a plan of a live CCD arrives, so the
+start order of CCD and robot does not matter, and again whenever the followed CCD's token goes
+(a restarted CCD is a new epoch that knows no goal yet).
+
+Which CCD (``CcdFollowing``, pure): a plan is taken only when its ``ccd_epoch`` names a live
+token. The robot follows the epoch of the first such plan and ignores every other epoch while
+that token lives; when it goes, the next live CCD's plans are followed. A plan with no epoch,
+or a foreign one (e.g. ``plan_id`` 2**53 from a peer that holds no token), changes nothing.
+Without authentication a peer can still declare a token of its own before the real CCD does,
+or reuse the real epoch: that is what ``--secure`` (docs/PROTOCOL.md, "Security") is for.
 """
 
 from __future__ import annotations
@@ -31,6 +40,42 @@ class PathReceived:
     payload: bytes
 
 
+@dataclass(frozen=True)
+class CcdToken:
+    """A CCD liveliness token (``{prefix}/ccd/alive/{epoch}``) appeared or went away."""
+
+    key: str
+    alive: bool
+
+
+class CcdFollowing:
+    """Which CCD's plans a robot takes (pure): see the module docstring."""
+
+    def __init__(self) -> None:
+        self.live: set[str] = set()
+        self.followed: str | None = None
+        self.ignored = 0  # plans of no live or of another CCD
+
+    def token(self, epoch: str, alive: bool) -> bool:
+        """A token change; True when the followed CCD just went away."""
+        if alive:
+            self.live.add(epoch)
+            return False
+        self.live.discard(epoch)
+        if epoch == self.followed:
+            self.followed = None
+            return True
+        return False
+
+    def accepts(self, epoch: str | None) -> bool:
+        """Whether a plan of ``epoch`` is to be followed (following its CCD if none is yet)."""
+        if epoch is None or epoch not in self.live or self.followed not in (None, epoch):
+            self.ignored += 1
+            return False
+        self.followed = epoch
+        return True
+
+
 class CcdNavigation:
     """Follow the CCD's plans for ``robot_id`` towards ``goal``."""
 
@@ -42,13 +87,15 @@ class CcdNavigation:
         self.keys = Keys(cfg.network.prefix)
         self.robot_id = robot_id
         self.goal = goal
-        self._inbox: queue.SimpleQueue[PathReceived] = queue.SimpleQueue()
+        self.following = CcdFollowing()
+        self._inbox: queue.SimpleQueue[PathReceived | CcdToken] = queue.SimpleQueue()
         self._goal_pub: Publisher | None = None
         self._last_goal_s = -1e18  # time.time() of the last goal sent
         self.goals_sent = 0
 
     def start(self) -> None:
         k = self.keys
+        self.bus.liveliness_subscribe(k.ccd_alive_all, lambda key, alive: self._inbox.put(CcdToken(key, alive)))
         self.bus.subscribe(k.robot_path(self.robot_id), lambda key, p: self._inbox.put(PathReceived(p)))
         self._goal_pub = self.bus.publisher(k.robot_goal(self.robot_id), command=True, json_payload=True)
 
@@ -60,14 +107,26 @@ class CcdNavigation:
             except queue.Empty:
                 return updates
             try:
+                if isinstance(item, CcdToken):
+                    epoch = self.keys.epoch_of(item.key)
+                    if self.following.token(epoch, item.alive):
+                        log.warning("%s: the CCD %s is gone: waiting for a live CCD", self.robot_id, epoch)
+                        self._last_goal_s = -1e18  # tell the next CCD the goal at once
+                    continue
                 msg = PathMsg.from_bytes(item.payload)
             except MessageError as err:
                 log.warning("%s: ignored malformed message: %s", self.robot_id, err)
                 continue
-            updates.append(NewPlan(msg.plan_id, msg.waypoints, msg.reason))
+            was = self.following.followed
+            if not self.following.accepts(msg.ccd_epoch):
+                log.debug("%s: ignored a plan of CCD %s (following %s)", self.robot_id, msg.ccd_epoch, was)
+                continue
+            if was != self.following.followed:
+                log.info("%s: following CCD %s", self.robot_id, self.following.followed)
+            updates.append(NewPlan(msg.plan_id, msg.waypoints, msg.reason, msg.ccd_epoch))
 
     def after_plans(self, now: float, follower: PlanFollower) -> None:
-        if follower.plan_id is None and now - self._last_goal_s >= self.cfg.robot.goal_resend_s:
+        if self.following.followed is None and now - self._last_goal_s >= self.cfg.robot.goal_resend_s:
             if self._goal_pub is None:
                 raise RuntimeError(f"{self.robot_id}: step before start()")
             self._goal_pub.put(self.goal.to_bytes())
@@ -75,4 +134,4 @@ class CcdNavigation:
             self.goals_sent += 1
 
 
-__all__ = ["CcdNavigation", "PathReceived"]
+__all__ = ["CcdFollowing", "CcdNavigation", "CcdToken", "PathReceived"]

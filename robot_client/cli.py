@@ -6,7 +6,8 @@
                      [--connect EP] [--local-only] [--duration S] [--trace FILE]
 
 ``--local-only`` is the paper's baseline: the robot ignores the CCD's global map and plans from
-its own short-range sensing (``robot.local_sensing_range_m``).
+its own short-range sensing (``robot.local_sensing_range_m``). With ``--secure DIR`` the robot
+uses the identity ``robot-{ID}`` of DIR.
 """
 
 from __future__ import annotations
@@ -24,9 +25,10 @@ from wsn_common.io.cli import (
     install_stop_signals,
     load_scenario,
     make_parser,
-    network_overrides,
     run_cli,
+    session_spec,
 )
+from wsn_common.security import robot_identity
 from wsn_common.errors import ConfigError
 from wsn_common.geometry import Grid
 from wsn_common.protocol import Goal, ROBOT_ID_PATTERN
@@ -55,8 +57,6 @@ def parse_place(text: str, grid: Grid, what: str) -> tuple[float, float, int | N
 def cmd_run(args) -> int:
     import re
 
-    from wsn_common.io.zenoh_bus import Bus
-
     from robot_client.client import RobotClient
 
     cfg = load_scenario(args)
@@ -74,8 +74,8 @@ def cmd_run(args) -> int:
     goal = Goal(cell=gcell) if gcell is not None else Goal(x=gx, y=gy)
     stop = threading.Event()
     install_stop_signals(stop)
-    listen, connect = network_overrides(cfg, args)
-    with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
+    spec = session_spec(cfg, args, robot_identity(args.robot_id))  # --secure: robot-{id}
+    with spec.open(cfg.network) as bus:
         client = RobotClient(cfg, bus, args.robot_id, goal, (sx, sy), local_only=args.local_only,
                              epoch=args.epoch)
         client.start()

@@ -91,13 +91,13 @@ class RobotClient:
     # ---- plans ---------------------------------------------------------------------------------
     def _take(self, update: PlanUpdate, now: float) -> None:
         match update:
-            case NewPlan(plan_id, waypoints, reason):
-                if self.follower.on_plan(plan_id, waypoints, reason, now):
+            case NewPlan(plan_id, waypoints, reason, ccd_epoch):
+                if self.follower.on_plan(plan_id, waypoints, reason, now, ccd_epoch):
                     self._record_plan(now, plan_id, reason, len(waypoints))
             case ConfirmPlan():
                 if self.follower.plan_id is not None:
                     self.follower.on_plan(self.follower.plan_id, self.follower.waypoints,
-                                          PlanReason.REFRESH, now)
+                                          PlanReason.REFRESH, now, self.follower.ccd_epoch)
 
     def _record_plan(self, now: float, plan_id: int, reason: PlanReason, n: int) -> None:
         cell = self.grid.cell_at(*np.clip([self.state.x, self.state.y], 0, [self.grid.width_m, self.grid.height_m]))

@@ -6,9 +6,14 @@ through the ``stamp_now`` / ``now`` arguments (seconds of one clock, the client'
 
 Theory of operation
 -------------------
-*Which plan.* Plans carry an increasing ``plan_id``. A higher id replaces the current plan; a
-lower id is late and ignored. The same id again is the CCD's periodic re-send: it changes
-nothing but counts as a sign of life. A plan stays *valid* until ``stale_plan_s`` after the last
+*Which plan.* Plans carry an increasing ``plan_id`` within one CCD epoch (``ccd_epoch``, the
+CCD start's id; the caller, ``robot_client.ccd_navigation``, passes only plans of the live CCD
+it follows). A plan of another epoch starts a new stream and replaces the current plan
+whatever its id. A higher id replaces the current plan; a lower id is late and ignored, unless
+the current plan is stale: then the lower id is what the CCD still sends, and it replaces the
+current plan, so one forged message with a huge id holds a robot for ``stale_plan_s`` at most.
+The same id again is the CCD's periodic re-send: it changes nothing but counts as a sign of
+life. A plan stays *valid* until ``stale_plan_s`` after the last
 message of the current plan; past that the robot brakes (``stopped_stale``) until the next
 message of the current plan or a newer plan. An empty waypoint list (the CCD sends it with
 reason ``PlanReason.NO_PATH``, :mod:`wsn_common.protocol`) means stop (``stopped_no_path``).
@@ -147,6 +152,7 @@ class PlanFollower:
     def __init__(self, config: RobotConfig) -> None:
         self._cfg = config
         self._plan_id: int | None = None
+        self._epoch: str | None = None
         self._points = np.zeros((0, 2))
         self._caps = np.zeros(0)
         self._arc = np.zeros(0)          # path length from waypoint 0 to each waypoint, metres
@@ -160,7 +166,8 @@ class PlanFollower:
         self.odometer = Odometer()
 
     # ---- input ---------------------------------------------------------------------------------
-    def on_plan(self, plan_id: int, waypoints, reason: str, stamp_now: float) -> bool:
+    def on_plan(self, plan_id: int, waypoints, reason: str, stamp_now: float,
+                ccd_epoch: str | None = None) -> bool:
         """Take a plan message received at ``stamp_now`` (seconds).
 
         Parameters
@@ -174,12 +181,15 @@ class PlanFollower:
             (``PlanReason.NO_PATH`` comes with no waypoints); kept, never interpreted.
         stamp_now : float
             Receive time, seconds, the clock of :meth:`command`.
+        ccd_epoch : str or None
+            The sending CCD's epoch; plan ids compare only within one.
 
         Returns
         -------
         bool
             True when the plan replaced the current one; False for an older or the same id
-            (the same id still refreshes the plan's validity).
+            (the same id still refreshes the plan's validity) of the current epoch while the
+            current plan is not stale.
 
         Raises
         ------
@@ -187,12 +197,16 @@ class PlanFollower:
             The waypoints are not a finite ``(n, 2)`` array (checked only for new plans).
         """
         plan_id = operator.index(plan_id)
-        if self._plan_id is not None and plan_id <= self._plan_id:
-            if plan_id == self._plan_id:
-                self._last_msg_s = max(self._last_msg_s, float(stamp_now))
+        same_stream = self._plan_id is not None and ccd_epoch == self._epoch
+        if same_stream and plan_id == self._plan_id:
+            self._last_msg_s = max(self._last_msg_s, float(stamp_now))
+            return False
+        stale = float(stamp_now) - self._last_msg_s > self._cfg.stale_plan_s
+        if same_stream and plan_id < self._plan_id and not stale:  # type: ignore[operator]
             return False
         points = _clean_waypoints(waypoints)
         self._plan_id = plan_id
+        self._epoch = ccd_epoch
         self._reason = reason
         self._points = points
         self._caps = corner_speed_caps(points, self._cfg)
@@ -278,6 +292,11 @@ class PlanFollower:
     def plan_id(self) -> int | None:
         """Id of the current plan, None before the first one."""
         return self._plan_id
+
+    @property
+    def ccd_epoch(self) -> str | None:
+        """The epoch of the CCD the current plan came from."""
+        return self._epoch
 
     @property
     def reason(self) -> str | None:

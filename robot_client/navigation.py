@@ -25,12 +25,14 @@ from robot_client.kinematics import RobotState
 class NewPlan:
     """A plan message for the follower; recorded in the run when it replaces the current one.
 
-    ``waypoints`` is ``[[x, y], ...]`` in metres (empty with ``PlanReason.NO_PATH``).
+    ``waypoints`` is ``[[x, y], ...]`` in metres (empty with ``PlanReason.NO_PATH``);
+    ``ccd_epoch`` the sending CCD's epoch (None for a robot's own plans).
     """
 
     plan_id: int
     waypoints: Sequence[Sequence[float]]
     reason: PlanReason
+    ccd_epoch: str | None = None
 
 
 @dataclass(frozen=True)

@@ -9,7 +9,9 @@
 
 ``run`` without ``--node-index`` starts K child processes (separate interpreters, never a fork
 after Zenoh is up) that split the scenario's sensors in contiguous shares, and supervises them;
-with ``--node-index I`` it runs only the I-th share in this process.
+with ``--node-index I`` it runs only the I-th share in this process. With ``--secure DIR`` node
+process I uses the identity ``node{I}`` of DIR and ``world`` the operator's (``operator``, or
+``operator0`` when there are several; ``--identity`` picks another).
 """
 
 from __future__ import annotations
@@ -28,9 +30,12 @@ from wsn_common.io.cli import (
     install_stop_signals,
     load_scenario,
     make_parser,
+    default_operator,
     network_overrides,
     run_cli,
+    session_spec,
 )
+from wsn_common.security import node_identity
 from wsn_common.io.supervisor import Supervisor
 from wsn_common.config import ScenarioConfig, dump_config
 from wsn_common.errors import ConfigError, MessageError
@@ -44,8 +49,6 @@ log = logging.getLogger("sensor_nodes")
 
 
 def _run_one(cfg: ScenarioConfig, args) -> int:
-    from wsn_common.io.zenoh_bus import Bus
-
     from sensor_nodes.node import SensorNode, node_id_for, node_share
 
     n = len(scenario_sensors(cfg))
@@ -53,9 +56,9 @@ def _run_one(cfg: ScenarioConfig, args) -> int:
     node_id = args.node_id or node_id_for(args.node_index)
     stop = threading.Event()
     install_stop_signals(stop)
-    listen, connect = network_overrides(cfg, args)
+    spec = session_spec(cfg, args, node_identity(args.node_index))  # --secure: child i is node{i}
     epoch = args.epoch if args.epoch is not None else time.time()
-    with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
+    with spec.open(cfg.network) as bus:
         node = SensorNode(cfg, node_id, share, bus, epoch=epoch,
                           seed=cfg.world.seed + args.node_index, batch_size=args.batch_size)
         node.start()
@@ -71,6 +74,9 @@ def _spawn_children(cfg: ScenarioConfig, args) -> int:
     """Run the K shares as child processes until all exit or we are stopped; the exit status
     is the worst child's."""
     network_overrides(cfg, args)  # a malformed endpoint fails here, not once in every child
+    # ... and so do a missing identity (--secure: child i is node{i}) and a bad --zenoh-config
+    specs = [session_spec(cfg, args, node_identity(i)) for i in range(args.nodes)]
+    options = specs[0].child_options
     epoch = args.epoch if args.epoch is not None else time.time()
     resolved = dump_config(cfg).encode()
     children = Supervisor(stop_grace_s=cfg.ccd.worker_stop_grace_s, kind="node process")
@@ -85,7 +91,7 @@ def _spawn_children(cfg: ScenarioConfig, args) -> int:
                 cmd += [flag, str(value)]
         for ep in args.connect or []:
             cmd += ["--connect", ep]
-        children.start(f"node{i}", cmd, stdin_payload=resolved)
+        children.start(f"node{i}", cmd + list(options), stdin_payload=resolved)
     log.info("started %d node processes: %s", args.nodes, ", ".join(str(p) for p in children.pids().values()))
     stop = threading.Event()
     install_stop_signals(stop)
@@ -113,6 +119,9 @@ def cmd_run(args) -> int:
             raise ConfigError(f"--node-index {args.node_index} is not in 0..{args.nodes - 1}")
         if args.node_id is not None and not re.match(NODE_ID_PATTERN, args.node_id):
             raise ConfigError(f"--node-id {args.node_id!r} must match {NODE_ID_PATTERN}")
+        if args.secure and args.node_id not in (None, node_identity(args.node_index)):
+            raise ConfigError(f"--node-id {args.node_id!r}: with --secure node process {args.node_index} is "
+                              f"{node_identity(args.node_index)} and may publish only as that node")
         return _run_one(cfg, args)
     if args.listen:
         raise ConfigError("--listen needs --node-index (each child would need its own endpoint)")
@@ -194,8 +203,6 @@ def _wait_for_nodes(bus, keys: Keys, cfg: ScenarioConfig, deadline: float) -> li
 
 
 def cmd_world(args) -> int:
-    from wsn_common.io.zenoh_bus import Bus
-
     cfg = load_scenario(args)
     keys = Keys(cfg.network.prefix)
     if args.action == "add":
@@ -207,8 +214,8 @@ def cmd_world(args) -> int:
         cmd = WorldCommand(op="remove", id=args.id)
     else:
         cmd = None
-    listen, connect = network_overrides(cfg, args)
-    with Bus.open(cfg.network, listen=listen, connect=connect) as bus:
+    spec = session_spec(cfg, args, default_operator(args.secure) if args.secure else None)
+    with spec.open(cfg.network) as bus:
         deadline = time.time() + args.timeout
         states = _wait_for_nodes(bus, keys, cfg, deadline)
         if not states:

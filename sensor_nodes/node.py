@@ -53,7 +53,7 @@ from sensor_nodes.sonar import SonarSimulator
 
 log = logging.getLogger("sensor_nodes.node")
 
-__all__ = ["NodeCounters", "RobotPoseReceived", "SensorNode", "TilingReceived",
+__all__ = ["CcdTokenChanged", "NodeCounters", "RobotPoseReceived", "SensorNode", "TilingReceived",
            "WorldCommandReceived", "node_id_for", "node_share"]
 
 
@@ -63,6 +63,14 @@ class TilingReceived:
     """A ``protocol.Tiling`` from the CCD (published or answered to our query)."""
 
     payload: bytes
+
+
+@dataclass(frozen=True)
+class CcdTokenChanged:
+    """A CCD liveliness token (``{prefix}/ccd/alive/{epoch}``) appeared or went away."""
+
+    key: str
+    alive: bool
 
 
 @dataclass(frozen=True)
@@ -80,7 +88,7 @@ class RobotPoseReceived:
     payload: bytes
 
 
-InboxItem = TilingReceived | WorldCommandReceived | RobotPoseReceived
+InboxItem = TilingReceived | CcdTokenChanged | WorldCommandReceived | RobotPoseReceived
 
 
 @dataclass
@@ -91,6 +99,7 @@ class NodeCounters:
     batches_sent: int = 0
     commands_applied: int = 0
     commands_malformed: int = 0  # malformed commands, poses or tilings from peers
+    tilings_ignored: int = 0  # tilings of no live CCD (not followed, see TilingFollower)
 
 
 class SensorNode:
@@ -149,6 +158,7 @@ class SensorNode:
         self.bus.queryable(k.world_state(self.node_id), self._world_state_reply)
         self.bus.subscribe(k.world_commands, lambda key, payload: self._inbox.put(WorldCommandReceived(payload)))
         self.bus.subscribe(k.robot_pose_all, lambda key, payload: self._inbox.put(RobotPoseReceived(key, payload)))
+        self.bus.liveliness_subscribe(k.ccd_alive_all, lambda key, alive: self._inbox.put(CcdTokenChanged(key, alive)))
         self.bus.subscribe(k.ccd_tiling, lambda key, payload: self._inbox.put(TilingReceived(payload)))
         self._publisher = self.bus.publisher(k.readings(self.node_id))
         self._events_pub = self.bus.publisher(k.world_events(self.node_id), json_payload=True, command=True)
@@ -221,7 +231,15 @@ class SensorNode:
     def _apply(self, item: InboxItem) -> None:
         match item:
             case TilingReceived(payload):
-                self.follow_tiling(Tiling.from_bytes(payload))
+                msg = self._tiling.offer(Tiling.from_bytes(payload))
+                if msg is None:
+                    self.counters.tilings_ignored += 1
+                else:
+                    self.follow_tiling(msg)
+            case CcdTokenChanged(key, alive):
+                kept = self._tiling.ccd_token(self.keys.epoch_of(key), alive)
+                if kept is not None:
+                    self.follow_tiling(kept)
             case WorldCommandReceived(payload):
                 self._apply_world_command(WorldCommand.from_bytes(payload))
             case RobotPoseReceived(key, payload):

@@ -152,7 +152,15 @@ class TilingFollower:
 
     Remembers the last announcement (its stamp aside), so the CCD's periodic repeat is a no-op,
     and computes the cone bounding boxes once, on the first tiled announcement.
+
+    Only a live CCD is followed (``offer``): a tiling whose ``ccd_epoch`` names no live CCD
+    token (``ccd_token``) is kept aside, at most ``MAX_PENDING_TILINGS`` epochs of them, and
+    followed when that token appears (Zenoh does not order a token against data, so the real
+    CCD's tiling may come first); one with no epoch, or whose token never comes, is never
+    followed. So a peer that only publishes on ``ccd/tiling`` cannot divert the readings.
     """
+
+    MAX_PENDING_TILINGS = 4
 
     def __init__(self, keys: Keys, node_id: str, raster_shape: Sequence[int],
                  cone_bbox: Callable[[], np.ndarray]) -> None:
@@ -162,7 +170,31 @@ class TilingFollower:
         self._cone_bbox_fn = cone_bbox
         self._bbox: np.ndarray | None = None
         self._last: dict | None = None
+        self._live: set[str] = set()
+        self._pending: dict[str, Tiling] = {}
+        self.ignored = 0  # tilings of no live CCD, so far
         self.routing = untiled_routing(keys, node_id, reason="no CCD announcement yet")
+
+    def offer(self, msg: Tiling) -> Tiling | None:
+        """``msg`` if a live CCD sent it (then ``follow`` it), else None (kept aside)."""
+        if msg.ccd_epoch is not None and msg.ccd_epoch in self._live:
+            return msg
+        self.ignored += 1
+        if msg.ccd_epoch is not None:
+            self._pending.pop(msg.ccd_epoch, None)
+            self._pending[msg.ccd_epoch] = msg
+            while len(self._pending) > self.MAX_PENDING_TILINGS:
+                self._pending.pop(next(iter(self._pending)))
+        return None
+
+    def ccd_token(self, epoch: str, alive: bool) -> Tiling | None:
+        """A CCD token appeared or went; the tiling to ``follow`` now (one kept aside), or None."""
+        if not alive:
+            self._live.discard(epoch)
+            self._pending.pop(epoch, None)
+            return None
+        self._live.add(epoch)
+        return self._pending.pop(epoch, None)
 
     def _cone_bbox(self) -> np.ndarray:
         if self._bbox is None:

@@ -37,9 +37,9 @@ def test_good_foreign_stale_short_and_garbage_batches_are_all_accounted(core):
     good = one_round(core, range(32), 0, 1.0, 0.2)
     foreign = one_round(core, range(32, 40), 1, 1.1, 0.2)  # n0 sends n1's sensors
     stale = one_round(core, range(4), 0, 1.2, 0.2)         # seq 0 again
-    short = encode_readings([0, 1], [1, 1], [1.3, 1.3], [0.1, 0.1])[:-3]
+    short = encode_readings([0, 1], [1, 1], [1.3, 1.3], [0.1, 0.1])[:-3]  # counts the 1 whole record it holds
     b.push([("n0", good), ("n0", foreign), ("n0", stale), ("n0", short), ("n0", b"garbage")])
-    assert b.pending_batches == 5 and b.pending_readings == 32 + 8 + 4 + 2
+    assert b.pending_batches == 5 and b.pending_readings == 32 + 8 + 4 + 1
     assert core.counters.received == 0  # nothing applied before a step
     assert_accounting(b)
     dirty = b.step()
@@ -47,7 +47,7 @@ def test_good_foreign_stale_short_and_garbage_batches_are_all_accounted(core):
     k = core.counters
     assert k.applied == 32 and k.batches == 5 and k.batches_malformed == 2
     assert k.rejected_reasons == {"sensor_not_hosted_by_node": 8, "stale_or_duplicate_seq": 4,
-                                  "malformed_batch": 2}
+                                  "malformed_batch": 1}
     assert_accounting(b)
 
 

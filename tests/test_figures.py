@@ -1,4 +1,4 @@
-"""ccd_server.tools.figures: the two plots write real PNGs; obstacle outlines follow the raster."""
+"""ccd_server.tools.figures: the plots write real PNGs; obstacle outlines follow the raster."""
 
 from __future__ import annotations
 
@@ -8,7 +8,16 @@ import sys
 import numpy as np
 import pytest
 
-from ccd_server.tools.figures import _crop_box, _Frame, _mask_edges, plot_static_map, plot_trajectories, reachable_from
+from ccd_server.tools.figures import (
+    _crop_box,
+    _Frame,
+    _mask_edges,
+    plot_calibration,
+    plot_cspace,
+    plot_static_map,
+    plot_trajectories,
+    reachable_from,
+)
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -130,3 +139,35 @@ def test_crop_box_keeps_the_cells_around_the_points_plus_a_margin():
     assert _crop_box(frame, pts, 2) == (0, 4, 0, 4)
     assert _crop_box(frame, np.array([[1.9, 0.1]]), 1) == (8, 10, 8, 10)  # clipped to the area
     assert _crop_box(frame, np.zeros((0, 2)), 2) == (0, 10, 0, 10)
+
+
+def test_plot_cspace_writes_one_panel_per_threshold(tmp_path):
+    one, three = tmp_path / "c1.png", tmp_path / "c3.png"
+    plot_cspace(_arrays(), one, title="c-space", radius_m=0.05, thresholds=[0.5])
+    plot_cspace(_arrays(), three, title="c-space", radius_m=0.05, thresholds=[0.2, 0.5, 0.8],
+                notes={0.5: "a note"})
+    (w1, h1), (w3, h3) = _png_size(one), _png_size(three)
+    assert h1 == h3 and 2.5 * w1 < w3 < 3.5 * w1
+    with pytest.raises(ValueError):
+        plot_cspace(_arrays(), tmp_path / "none.png", title="x", radius_m=0.05, thresholds=[])
+
+
+def _calibration_doc(chosen: bool) -> dict:
+    def row(t, fs, esc):
+        q = {"p10": 0.0, "median": esc / 10, "p90": esc / 5, "mean": esc / 10}
+        return {"threshold": t, "layouts_with_false_safe": fs, "escape_share_robot": esc,
+                "escape_radius_m": q, "ideal_escape_radius_m": {"median": 0.08}}
+    table = {"dr=0.05 mod=off dombi": [row(0.1, 5, 0.8), row(0.3, 0, 0.2)],
+             "dr=0.05 mod=on algebraic_sum": [row(0.1, 1, 0.5), row(0.3, 0, 0.0)]}
+    return {"table": table, "layouts": 10, "robot_radius_m": 0.04, "covered_cells": [2, 5, 6],
+            "area_coverage": {"min": 0.02, "max": 0.25},
+            "chosen": {"setting": "dr=0.05 mod=off dombi", **table["dr=0.05 mod=off dombi"][1]}
+            if chosen else None}
+
+
+@pytest.mark.parametrize("chosen", [True, False])
+def test_plot_calibration_writes_a_png(tmp_path, chosen):
+    out = tmp_path / "cal.png"
+    plot_calibration(_calibration_doc(chosen), out)
+    w, h = _png_size(out)
+    assert out.stat().st_size > 10_000 and w > 1.8 * h

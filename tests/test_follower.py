@@ -241,3 +241,20 @@ def test_straight_through_waypoints_do_not_slow_the_robot():
     cruise = [s.speed for _, s, _, _ in log if 0.7 < s.x < 3.0 - 0.125 - 0.05]  # before braking
     assert min(cruise) == pytest.approx(CFG.max_speed_mps)
     assert f.status == "arrived" and abs(end.x - 3.0) <= TOL
+
+
+def test_a_huge_forged_id_holds_the_robot_only_until_it_goes_stale():
+    f = PlanFollower(CFG)
+    assert f.on_plan(5, [[0.0, 0.0], [1.0, 0.0]], "new_goal", 0.0, "ccd0")
+    assert f.on_plan(2**53, [[0.0, 0.0], [0.0, -1.0]], "new_goal", 0.1, "ccd0")  # forged
+    assert not f.on_plan(5, [[0.0, 0.0], [1.0, 0.0]], "refresh", 0.5, "ccd0")  # not stale yet
+    assert f.on_plan(5, [[0.0, 0.0], [1.0, 0.0]], "refresh", 1.2, "ccd0")  # stale: the CCD's again
+    assert f.plan_id == 5 and np.array_equal(f.waypoints, [[0.0, 0.0], [1.0, 0.0]])
+
+
+def test_plan_ids_compare_only_within_one_ccd_epoch():
+    f = PlanFollower(CFG)
+    assert f.on_plan(10**12, [[0.0, 0.0], [1.0, 0.0]], "new_goal", 0.0, "old")
+    assert f.on_plan(1, [[0.0, 0.0], [0.0, 1.0]], "new_goal", 0.1, "new")  # a restarted CCD
+    assert f.plan_id == 1 and f.ccd_epoch == "new"
+    assert not f.on_plan(1, [[9.0, 9.0]], "refresh", 0.2, "new")

@@ -15,10 +15,13 @@ from wsn_common.cone_geometry import first_hit_circles
 # 1 m x 1 m: 4 x 4 cells, 64 corner sensors, 40 x 40 raster points of 2.5 cm
 CFG = config_from_dict({"area": {"width_m": 1.0, "height_m": 1.0}, "aggregation": {"window_s": 30.0}})
 DOCUMENTED_KEYS = {"E", "O", "A", "I", "S", "U", "cell_id", "occupancy", "logodds", "truth", "x_m", "y_m",
-                   "resolution_m", "safe_threshold", "robot_radius_m", "map_version"}
+                   "resolution_m", "safe_threshold", "robot_radius_m", "map_version", "occupancy_grid",
+                   "origin_m", "frame_id"}
 
 
 def announcement(core: MapCore, node: str, positions) -> SensorAnnouncement:
+    """The node's announcement, its liveliness token seen first (as an honest node's is)."""
+    core.on_node_alive(node)
     s = core.sensors
     return SensorAnnouncement(node_id=node, stamp=0.0, sensors=[
         SensorInfo(id=int(s.ids[i]), x_m=float(s.x_m[i]), y_m=float(s.y_m[i]),
@@ -60,18 +63,18 @@ def test_mixed_good_and_bad_batches_balance(core):
     foreign = one_round(core, range(32, 40), 1, 1.1, 0.2)      # n0 sends n1's sensors: 8 rejected
     stale = one_round(core, range(4), 0, 1.2, 0.2)             # seq 0 again: 4 rejected
     mixed = encode_readings([0, 1, 999, 2], [1, 1, 1, 1], [1.3, np.nan, 1.3, 1.3], [0.1, 0.1, 0.1, 5.0])
-    short = mixed[:-3]                                         # readable header, wrong length: 4 rejected
+    short = mixed[:-3]                                         # readable header, wrong length: the 3 whole records it holds rejected
     garbage = b"nonsense"                                      # unreadable: counted as malformed only
     dirty = core.on_batches([("n0", good0), ("n1", good1), ("n0", foreign), ("n0", stale),
                              ("n0", mixed), ("n0", short), ("n0", garbage), ("ghost", good0)])
     assert not dirty.is_empty
     c = core.counters
     assert c.batches == 8 and c.batches_malformed == 2
-    assert c.received == 32 + 32 + 8 + 4 + 4 + 4 + 32
+    assert c.received == 32 + 32 + 8 + 4 + 4 + 3 + 32
     assert c.applied == 64 + 1 and c.filtered == 0
     assert c.rejected_reasons == {
         "sensor_not_hosted_by_node": 8, "stale_or_duplicate_seq": 4, "bad_stamp": 1,
-        "unknown_sensor": 1, "range_out_of_bounds": 1, "malformed_batch": 4, "node_not_alive": 32,
+        "unknown_sensor": 1, "range_out_of_bounds": 1, "malformed_batch": 3, "node_not_alive": 32,
     }
     assert_accounting(core)
 

@@ -168,7 +168,8 @@ async def test_malformed_and_invalid_readings_are_counted_not_fatal(harness):
         key = harness.keys.readings("node0")
         now = time.time()
         peer.put(key, b"garbage", json_payload=False)
-        peer.put(key, encode_readings([0], [0], [now], [0.1])[:-3], json_payload=False)  # truncated
+        # truncated: of the 2 records its header claims it holds 1 whole one, and that is counted
+        peer.put(key, encode_readings([0, 0], [0, 1], [now, now], [0.1, 0.1])[:-3], json_payload=False)
         peer.put(key, encode_readings([99999, 1, 2, 3], [0, 0, 0, 0], [now, np.nan, now, now],
                                       [0.1, 0.1, 5.0, np.nan]), json_payload=False)
         peer.put(harness.keys.readings("intruder"), encode_readings([4], [0], [now], [0.1]), json_payload=False)

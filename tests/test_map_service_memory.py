@@ -139,13 +139,13 @@ async def test_malformed_and_invalid_readings_are_counted_not_fatal(network):
         await wait_for(lambda: service.status().sensors_alive == 64, what="placements accepted")
         good = node.round(time.time())
         node.put(b"garbage")
-        node.put(good[:-3])  # readable header, truncated body
+        node.put(good[:-3])  # readable header, truncated body: its 63 whole records count
         node.put(good, key=Keys().readings("intruder"))  # no such node alive
         network.settle()
         await wait_for(lambda: service.core.counters.batches == 3, what="batches processed")
         st = await status(peer)
         assert st.batches_malformed == 2 and balanced(st)
-        assert st.rejected_reasons == {"malformed_batch": 64, "node_not_alive": 64}
+        assert st.rejected_reasons == {"malformed_batch": 63, "node_not_alive": 64}
     finally:
         await service.stop()
 

@@ -314,3 +314,46 @@ def test_a_robot_parked_on_the_goal_gives_no_path():
     nav.set_pose("b", Pose(x=GOAL[0], y=0.1, stamp=1.1))  # it drives off, out of the way
     msg = only(nav.due(1.0 + 2 * STEP_S, 1))
     assert msg.reason == "map_changed" and msg.waypoints[-1] == pytest.approx(GOAL)
+
+
+# ---- trust (issue 11) ---------------------------------------------------------------------------------
+
+
+def test_plans_carry_the_ccd_epoch():
+    nav = Navigator(CFG, GRID, "ab12")
+    nav.map_changed(DirtyRegion.full(GRID.shape), *free_map())
+    nav.set_pose("a", Pose(x=START[0], y=START[1], stamp=0.0))
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    assert only(nav.due(1.0, 1)).ccd_epoch == "ab12"
+
+
+def test_a_radius_above_the_cap_is_refused():
+    nav = navigator()
+    cap = CFG.ccd.max_robot_radius_m
+    with pytest.raises(PlanningError, match="radius_m"):
+        nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1], radius_m=cap * 2))
+    assert nav.robots["a"].radius_m == RADIUS  # unchanged
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1], radius_m=cap))
+
+
+def test_silent_robots_expire_and_leave_the_other_plans():
+    nav = navigator()
+    nav.set_pose("a", Pose(x=START[0], y=START[1], stamp=0.0), now=0.0)
+    nav.set_pose("b", Pose(x=0.75, y=0.5, stamp=0.0), now=0.0)  # on a's way
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    assert nav.robots["a"].cost is not None and nav.robots["a"].cost.others_mask.any()
+    timeout = CFG.ccd.robot_timeout_s
+    nav.set_pose("a", Pose(x=START[0], y=START[1], stamp=timeout), now=timeout)
+    assert nav.expire(timeout + 0.01) == ["b"]
+    assert set(nav.robots) == {"a"} and not nav.robots["a"].cost.others_mask.any()
+    assert nav.robot_discs().shape == (1, 3)
+
+
+@pytest.mark.parametrize("pose,why", [
+    (Pose(x=5.0, y=0.5, stamp=100.0), "outside"),
+    (Pose(x=0.5, y=0.5, stamp=110.0), "bad_stamp"),
+    (Pose(x=0.5, y=0.5, stamp=0.0), "stale_stamp"),
+    (Pose(x=0.5, y=0.5, stamp=100.2), None),
+])
+def test_pose_refusals(pose, why):
+    assert navigator().pose_refusal(pose, 100.0) == why

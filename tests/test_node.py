@@ -67,10 +67,15 @@ def keys(cfg):
     return Keys(cfg.network.prefix)
 
 
+CCD_EPOCH = "ccd0"
+
+
 @pytest.fixture
 def peer(network, keys):
+    """Everything on the network; also plays the CCD's liveliness token."""
     p = Peer(network)
     p.listen(f"{keys.prefix}/**")  # everything on the network
+    p.bus.token(keys.ccd_alive(CCD_EPOCH))
     return p
 
 
@@ -85,7 +90,8 @@ def tiling_of(cfg, spec: str) -> Tiling:
     grid = Grid.from_config(cfg.area)
     layout = TileLayout.of(grid, spec)
     return Tiling(spec=spec, raster_shape=list(grid.shape),
-                  tiles=[TileInfo(id=t.id, region=t.region.as_list()) for t in layout.tiles], stamp=time.time())
+                  tiles=[TileInfo(id=t.id, region=t.region.as_list()) for t in layout.tiles], stamp=time.time(),
+                  ccd_epoch=CCD_EPOCH)
 
 
 def readings_on(peer: Peer, key: str) -> np.ndarray:
@@ -177,7 +183,8 @@ def test_the_node_follows_the_tiling_as_it_changes(cfg, network, keys, peer, cap
     network.settle()
     node.apply_inbox()
     assert node.routing is first
-    untiled = Tiling(spec="1x1", raster_shape=list(Grid.from_config(cfg.area).shape), tiles=[], stamp=time.time())
+    untiled = Tiling(spec="1x1", raster_shape=list(Grid.from_config(cfg.area).shape), tiles=[], stamp=time.time(),
+                     ccd_epoch=CCD_EPOCH)
     peer.bus.put(keys.ccd_tiling, untiled.to_bytes())
     network.settle()
     node.tick()
@@ -246,3 +253,31 @@ def test_robot_poses_put_robot_discs_in_the_world(cfg, network, keys, peer):
     assert node.world.robots == {"r1": (0.6, 0.5, r), "r2": (0.2, 0.7, r)}
     # the sonars see them: the disc is in what they can hit
     assert node.world.geometry().circles.shape[0] == 2
+
+
+# ---- only the live CCD is followed (issue 11, attack 6) ------------------------------------------------
+
+def test_a_tiling_of_no_live_ccd_is_never_followed(cfg, network, keys, peer):
+    node = make_node(cfg, network)
+    forged = tiling_of(cfg, "2x2")
+    for fake in (forged.model_copy(update={"ccd_epoch": "evil"}), forged.model_copy(update={"ccd_epoch": None})):
+        peer.bus.put(keys.ccd_tiling, fake.to_bytes())
+    network.settle()
+    node.tick()
+    network.settle()
+    assert node.routing.status == RouteStatus.UNTILED and node.counters.tilings_ignored == 2
+    assert len(peer.on(keys.readings("node0"))) == node.counters.batches_sent > 0
+
+
+def test_a_tiling_that_overtakes_its_ccd_token_is_followed_when_the_token_comes(cfg, network, keys, peer):
+    node = make_node(cfg, network)
+    ccd = network.bus()
+    late = tiling_of(cfg, "2x1").model_copy(update={"ccd_epoch": "ccd1"})
+    ccd.put(keys.ccd_tiling, late.to_bytes())
+    network.settle()
+    node.apply_inbox()
+    assert not node.routing.tiled
+    ccd.token(keys.ccd_alive("ccd1"))
+    network.settle()
+    node.apply_inbox()
+    assert node.routing.tiled and node.routing.spec == "2x1"

@@ -1,18 +1,23 @@
 """The paper's first experiment (configs/paper_static*.toml), built offline as ``build-map`` does.
 
-What is asserted is what the model really gives (docs/MODEL.md; the scenario files explain):
+What is asserted is what the model really gives (docs/MODEL.md; the scenario files explain). The
+scenarios use the setting ``ccd-server calibrate`` chose (docs/figures/calibration/): angular
+modulation on, safe_threshold 0.15, and a 0.04 m robot planned as a disc of 0.0525 m.
 
 - both configs: the binary occupancy grid (Fig. 8) marks cells 2, 21 and 22 occupied and cell 1
-  free, so cell 1 has no free neighbour; no obstacle point is ever classed safe;
-- realistic delta_r (0.05 m): the fuzzy map (Fig. 9) keeps safe points in the free part of every
-  partly covered cell, and a way out of cell 1 for the scenario's robot, which is a single raster
-  point: the passage is a seam about one point wide, so the demo robot (0.08 m) and even a robot
-  of one raster point's radius are trapped;
-- the paper's literal delta_r (0.15 m): no safe point is left in cells 2, 21, 22 and no passage.
+  free, so cell 1 has no free neighbour; no obstacle point is ever classed safe, and no
+  footprint-safe placement of the scenario's robot overlaps an obstacle;
+- realistic delta_r (0.05 m): the fuzzy map (Fig. 9) keeps about half of the free part of every
+  partly covered cell safe; the 0.04 m robot enters all three (the binary grid lets it into
+  none) but cannot leave cell 1 through them: the passage takes a robot planned at 0.04 m
+  (a 0.0275 m robot), not at 0.0525 m;
+- the paper's literal delta_r (0.15 m): little safe area in cells 2, 21, 22; only a single
+  raster point gets out, and the 0.04 m robot cannot even enter a partly covered cell.
 """
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 
@@ -24,16 +29,21 @@ from wsn_common.config import load_config
 from ccd_server.planning.costmap import CostField
 from wsn_common.discs import disc_half_widths
 from wsn_common.geometry import Grid
+from ccd_server.tools.calibration import distance_to_rects
+from ccd_server.tools.figures import reachable_from
 from ccd_server.tools.offline import build_map
 from wsn_common.gridsearch import NoPath, Plan, astar
 
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CALIBRATION = Path(__file__).resolve().parents[1] / "docs" / "figures" / "calibration" / "calibration.json"
 ROUNDS = 20
 PARTLY_COVERED = (2, 21, 22)
 BEYOND = (3, 23, 41, 42, 43)  # cells that touch none of cell 1's sides
 DEMO_ROBOT_RADIUS_M = 0.08
-RASTER_KEYS = ("E", "O", "A", "I", "S", "U", "cell_id", "occupancy", "logodds", "truth")
-SCALAR_KEYS = ("resolution_m", "safe_threshold", "robot_radius_m")
+ROBOT_RADIUS_M = 0.04  # the physical robot of the scenarios
+FOOTPRINT_PAD_M = 0.0125  # half a raster spacing (ccd-server calibrate --footprint-pad)
+RASTER_KEYS = ("E", "O", "A", "I", "S", "U", "cell_id", "occupancy", "logodds", "truth", "occupancy_grid")
+SCALAR_KEYS = ("resolution_m", "safe_threshold", "robot_radius_m", "frame_id")
 
 
 def _build(name: str):
@@ -96,11 +106,28 @@ def test_scenarios_are_the_papers_setup_and_differ_only_in_delta_r(realistic, li
         0.15, 0.25, 0.3, 1.2, 90.0, 0.01)
     assert cfg.aggregation.union == "dombi"
     assert (m.delta_r_m, lit.sensor_model.delta_r_m) == (0.05, 0.15)
+    assert m.angular_modulation and cfg.planner.safe_threshold == 0.15
+    assert cfg.robot.radius_m == pytest.approx(ROBOT_RADIUS_M + FOOTPRINT_PAD_M)
     a_dump, b_dump = cfg.model_dump(), lit.model_dump()
     for d in (a_dump, b_dump):
         d.pop("name")
         d["sensor_model"].pop("delta_r_m")
     assert a_dump == b_dump
+
+
+def test_the_scenario_uses_the_published_calibrations_choice(realistic):
+    cfg = realistic[0]
+    doc = json.loads(CALIBRATION.read_text())
+    chosen = doc["chosen"]
+    m = cfg.sensor_model
+    assert chosen["setting"] == f"dr={m.delta_r_m:g} mod={'on' if m.angular_modulation else 'off'} dombi"
+    assert chosen["threshold"] == cfg.planner.safe_threshold
+    assert chosen["false_safe_placements"] == 0 and chosen["false_safe_points"] == 0
+    assert doc["layouts"] >= 200 and doc["robot_radius_m"] == ROBOT_RADIUS_M
+    assert doc["footprint_pad_m"] == FOOTPRINT_PAD_M and doc["margin"] == cfg.planner.block_hysteresis
+    rows = {r["threshold"]: r for r in doc["table"][chosen["setting"]]}
+    lower = [r for t, r in rows.items() if t >= chosen["threshold"] - doc["margin"] - 1e-9]
+    assert all(r["false_safe_placements"] == 0 for r in lower)  # the margin, measured
 
 
 def test_obstacles_cover_at_most_a_quarter_of_cells_2_21_22(realistic):
@@ -134,53 +161,77 @@ def test_no_obstacle_point_is_classed_safe(either):
     assert np.all(s < cfg.planner.safe_threshold)
 
 
+def test_no_footprint_safe_placement_of_the_robot_overlaps_an_obstacle(either):
+    cfg, grid, arrays = either
+    field = CostField(grid.shape, grid.resolution_m, cfg.planner, cfg.robot.radius_m)
+    field.update(arrays["S"], arrays["U"], None)
+    dist = distance_to_rects(grid, [(*o.shape.min, *o.shape.max) for o in cfg.world.obstacles])
+    allowed = ~np.asarray(field.lethal)
+    assert allowed.sum() > 0.8 * allowed.size
+    assert not np.any(allowed & (dist < ROBOT_RADIUS_M))  # the real 0.04 m disc, exact geometry
+
+
 # ---- (b) realistic delta_r: a way out of cell 1 on the fuzzy map ------------------------------
+
+
+def _reach_cells(cfg, grid: Grid, arrays, radius_m: float) -> set[int]:
+    """Cells the robot's centre reaches from the centre of cell 1 with its footprint safe."""
+    reach = reachable_from(arrays["S"], grid.resolution_m, cfg.planner.safe_threshold, radius_m,
+                           grid.point_index(*grid.cell_center(1)))
+    return set(np.unique(arrays["cell_id"][reach]).tolist())
 
 
 def test_realistic_map_keeps_safe_area_in_partly_covered_cells(realistic):
     cfg, grid, arrays = realistic
-    s, truth = arrays["S"], arrays["truth"].astype(bool)
+    s, truth, t = arrays["S"], arrays["truth"].astype(bool), cfg.planner.safe_threshold
     for c in PARTLY_COVERED:
         free = s[grid.cell_slice(c)][~truth[grid.cell_slice(c)]]
-        assert np.nanmax(free) >= 0.7, c  # Fig. 9: light area inside the occupied cell
-    assert np.nanmin(s[grid.cell_slice(1)]) >= cfg.planner.safe_threshold
+        assert np.nanmax(free) >= 0.6, c  # Fig. 9: light area inside the occupied cell
+        assert np.mean(free >= t) >= 0.4, c  # about half of the free part is safe
+    assert np.nanmin(s[grid.cell_slice(1)]) >= 0.6
     far = s[100:, 100:]  # the bottom-right quarter, metres from any obstacle
-    assert np.nanmin(far) >= 0.8
+    assert np.nanmin(far) >= 0.6
 
 
-def test_realistic_map_has_a_passage_out_of_cell_1_for_the_scenario_robot(realistic):
+def test_the_robot_enters_every_partly_covered_cell_but_cannot_leave_cell_1(realistic):
     cfg, grid, arrays = realistic
+    assert cfg.robot.radius_m >= ROBOT_RADIUS_M
+    reached = _reach_cells(cfg, grid, arrays, cfg.robot.radius_m)
+    assert reached == {1, *PARTLY_COVERED}  # the binary grid allows none of 2, 21, 22
     plans = _plans(cfg, grid, arrays, cfg.robot.radius_m)
+    assert all(isinstance(p, NoPath) for p in plans.values()), plans
+
+
+def test_a_robot_planned_at_0_04_m_has_a_passage_out_of_cell_1(realistic):
+    cfg, grid, arrays = realistic
+    radius = ROBOT_RADIUS_M  # a 0.0275 m robot with the footprint pad
+    plans = _plans(cfg, grid, arrays, radius)
     assert all(isinstance(p, Plan) for p in plans.values()), plans
     for c in (3, 43):
         path = plans[c].path_rc
         assert arrays["cell_id"][tuple(path[0])] == 1 and arrays["cell_id"][tuple(path[-1])] == c
         steps = np.abs(np.diff(path, axis=0))
         assert steps.max() == 1  # 8-connected
-        ok = _footprint_min_s(arrays["S"], path, cfg.robot.radius_m / grid.resolution_m)
+        ok = _footprint_min_s(arrays["S"], path, radius / grid.resolution_m)
         assert np.all(ok >= cfg.planner.safe_threshold)  # footprint-eroded S along the way
         cells = set(arrays["cell_id"][path[:, 0], path[:, 1]].tolist())
         assert cells & set(PARTLY_COVERED)  # it goes through a partly covered cell
-
-
-def test_the_passage_is_about_one_raster_point_wide(realistic):
-    cfg, grid, arrays = realistic
-    assert cfg.robot.radius_m < grid.resolution_m  # the scenario robot is a single point
-    for radius in (grid.resolution_m, DEMO_ROBOT_RADIUS_M):
-        plans = _plans(cfg, grid, arrays, radius)
-        assert all(isinstance(p, NoPath) for p in plans.values()), (radius, plans)
+    for r in (cfg.robot.radius_m, DEMO_ROBOT_RADIUS_M):
+        assert all(isinstance(p, NoPath) for p in _plans(cfg, grid, arrays, r).values()), r
 
 
 # ---- the paper's literal delta_r ------------------------------------------------------------
 
 
-def test_literal_delta_r_leaves_no_safe_area_and_no_passage(literal):
+def test_literal_delta_r_leaves_little_safe_area_and_no_passage_for_the_robot(literal):
     cfg, grid, arrays = literal
-    s, truth = arrays["S"], arrays["truth"].astype(bool)
+    s, truth, t = arrays["S"], arrays["truth"].astype(bool), cfg.planner.safe_threshold
     for c in PARTLY_COVERED:
         free = s[grid.cell_slice(c)][~truth[grid.cell_slice(c)]]
-        assert np.nanmax(free) < 0.2, c  # the echo band is wider than half a cell
-    for radius in (cfg.robot.radius_m, DEMO_ROBOT_RADIUS_M):
+        assert np.nanmax(free) < 0.45, c  # the echo band is wider than half a cell
+        assert np.mean(free >= t) <= 0.25, c
+    assert _reach_cells(cfg, grid, arrays, cfg.robot.radius_m) == {1}  # not even into 2, 21, 22
+    for radius in (grid.resolution_m, cfg.robot.radius_m, DEMO_ROBOT_RADIUS_M):
         plans = _plans(cfg, grid, arrays, radius)
         assert all(isinstance(p, NoPath) for p in plans.values()), (radius, plans)
 
@@ -215,7 +266,8 @@ def test_build_map_writes_the_map_file(tmp_path, capsys):
     assert png.stat().st_size > 0
     with np.load(out) as z:
         data = {k: z[k] for k in z.files}
-    assert set(data) == set(RASTER_KEYS) | {"x_m", "y_m"} | set(SCALAR_KEYS)
+    assert set(data) == set(RASTER_KEYS) | {"x_m", "y_m", "origin_m"} | set(SCALAR_KEYS)  # docs/PROTOCOL.md
+    assert data["origin_m"].shape == (3,)
     shape = data["S"].shape
     assert shape == (20, 20)
     for k in RASTER_KEYS:

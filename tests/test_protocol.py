@@ -125,16 +125,17 @@ GOOD = encode_readings([1, 2], [0, 0], [1.0, 1.0], [0.1, np.nan])
         (GOOD[:11], None),                               # shorter than the header
         (b"WSNX" + GOOD[4:], None),                      # bad magic
         (GOOD[:4] + b"\x02" + GOOD[5:], 2),              # bad version
-        (GOOD[:-1], 2),                                  # one byte short
+        (GOOD[:-1], 1),                                  # one byte short: 1 whole record left
         (GOOD + b"\x00", 2),                             # one byte too many
-        (GOOD[:-READING_SIZE], 2),                       # a whole record missing
-        (GOOD[:8] + struct.pack("<I", 3) + GOOD[12:], 3),  # count says 3, carries 2
+        (GOOD[:-READING_SIZE], 1),                       # a whole record missing
+        (GOOD[:8] + struct.pack("<I", 3) + GOOD[12:], 2),  # count says 3, carries 2
+        (GOOD[:8] + struct.pack("<I", 2**32 - 1), 0),    # a bare header claiming 2**32 - 1
     ],
 )
 def test_malformed_batches_raise_message_error(payload, count):
     with pytest.raises(MessageError):
         decode_readings(payload)
-    assert peek_reading_count(payload) == count  # what the CCD counts as rejected
+    assert peek_reading_count(payload) == count  # what the CCD counts: never more than it carries
 
 
 # ---- JSON messages ----------------------------------------------------------------------------
@@ -477,3 +478,14 @@ def test_tile_keys():
         k.tile_of("site/a/robots/x/pose")
     with pytest.raises(MessageError):
         k.tile_sums("bad/id")
+
+
+def test_robot_and_ccd_ids_from_keys_are_checked():
+    k = Keys("wsn")
+    assert k.robot_of("wsn/robots/r1/goal") == "r1"
+    with pytest.raises(MessageError):
+        k.robot_of("wsn/robots/r.odd/goal")
+    assert k.epoch_of(k.ccd_alive("3f9c2a7d41b06e85")) == "3f9c2a7d41b06e85"
+    for bad in ("wsn/ccd/alive", "wsn/ccd/alive/a/b", "wsn/ccd/alive/a.b", "other/ccd/alive/a"):
+        with pytest.raises(MessageError):
+            k.epoch_of(bad)

@@ -35,10 +35,13 @@ SCENARIO = {
 class FakeCcd:
     """Hears the robot's goals and poses; publishes plans on its path key."""
 
-    def __init__(self, network: MemoryNetwork, keys: Keys, robot_id: str = "r1") -> None:
+    def __init__(self, network: MemoryNetwork, keys: Keys, robot_id: str = "r1",
+                 epoch: str = "ccd0") -> None:
         self.bus = network.bus()
         self.keys = keys
         self.robot_id = robot_id
+        self.epoch = epoch
+        self.token = self.bus.token(keys.ccd_alive(epoch))  # the CCD's liveliness, as the real one
         self.goals: list[Goal] = []
         self.poses: list[Pose] = []
         self.bus.subscribe(keys.robot_goal(robot_id), lambda k, p: self.goals.append(Goal.from_bytes(p)))
@@ -47,7 +50,7 @@ class FakeCcd:
 
     def plan(self, plan_id: int, waypoints, reason=PlanReason.NEW_GOAL) -> None:
         msg = PathMsg(plan_id=plan_id, map_version=1, waypoints=waypoints,
-                      cost=1.0, reason=reason, stamp=time.time(),
+                      cost=1.0, reason=reason, stamp=time.time(), ccd_epoch=self.epoch,
                       detail="unreachable" if reason == PlanReason.NO_PATH else None)
         self.path.put(msg.to_bytes())
 
@@ -208,3 +211,36 @@ def test_the_local_only_robot_plans_alone_and_applies_world_commands(cfg, networ
     assert ccd.goals == []  # it never asks the CCD
     network.settle()
     assert ccd.poses  # but publishes its poses
+
+
+# ---- which CCD (issue 11) -----------------------------------------------------------------------------
+
+
+def test_ccd_following_takes_only_the_live_ccd_it_follows():
+    from robot_client.ccd_navigation import CcdFollowing
+    f = CcdFollowing()
+    assert not f.accepts("a")  # no token yet
+    f.token("a", True)
+    f.token("evil", True)
+    assert f.accepts("a") and f.followed == "a"
+    assert not f.accepts("evil") and not f.accepts(None)
+    assert f.token("a", False) and f.followed is None  # the followed CCD went away
+    f.token("b", True)
+    assert f.accepts("b") and f.ignored == 3
+
+
+def test_plans_of_a_foreign_epoch_are_ignored(cfg, network, keys):
+    ccd = FakeCcd(network, keys)
+    client = RobotClient(cfg, network.bus(), "r1", Goal(x=0.9, y=0.1), (0.1, 0.1))
+    run = Running(client, duration_s=5.0)
+    try:
+        wait_for_sync(lambda: ccd.goals, timeout_s=10.0, what="the goal")
+        forged = PathMsg(plan_id=2**53, map_version=1, waypoints=[(0.1, 0.1), (0.1, 0.9)], cost=1.0,
+                         reason=PlanReason.NEW_GOAL, stamp=time.time(), ccd_epoch="evil")
+        ccd.path.put(forged.to_bytes())
+        ccd.plan(1, [(0.1, 0.1), (0.9, 0.1)])
+        wait_for_sync(lambda: client.follower.plan_id == 1, timeout_s=10.0, what="the real plan")
+        time.sleep(0.2)
+        assert client.follower.plan_id == 1 and client.navigation.following.ignored >= 1
+    finally:
+        run.close()

@@ -277,6 +277,9 @@ class NetworkConfig(_Model):
     lease_s: float = Field(1.0, gt=0, description="a hung peer is declared dead after this")
     connect_retry_max_s: float = Field(0.5, gt=0, description="retry period toward a missing peer")
     query_timeout_s: float = Field(2.0, gt=0, description="how long a query waits for its replies")
+    secure_connect_timeout_s: float = Field(
+        10.0, gt=0, description="--secure: a Zenoh client waits this long for the CCD (router) at "
+                                "start, then exits with one error line")
 
 
 class NodesConfig(_Model):
@@ -311,6 +314,62 @@ class CcdConfig(_Model):
     worker_watch_interval_s: float = Field(
         0.5, gt=0, description="how often the tiled CCD checks its workers (and a worker its parent)")
     worker_stop_grace_s: float = Field(5.0, gt=0, description="a worker that has not exited this long after SIGTERM is killed")
+    seq_window: int = Field(
+        100_000, ge=1, description="a sensor's seq jumping further than this (either way) is a "
+                                   "stream reset, not a gap: the jump is not applied until confirmed")
+    seq_resync_confirm: int = Field(
+        3, ge=1, description="consecutive readings a jumped stream needs, with none of the current "
+                             "stream in between, before it replaces the current one")
+    future_stamp_tolerance_s: float = Field(
+        0.5, ge=0, description="readings and poses stamped further ahead of the CCD clock: bad_stamp")
+    max_robot_radius_m: float = Field(
+        0.5, gt=0, description="a goal declaring a larger radius_m is refused (no_path, with the reason)")
+    robot_timeout_s: float = Field(
+        3.0, gt=0, description="a robot heard nothing from (pose or goal) this long leaves the plans")
+    task_restart_delay_s: float = Field(
+        0.2, ge=0, description="a supervised CCD task that died is restarted after this delay")
+    seq_resync_silence_s: float = Field(
+        0.5, ge=0, description="a jumped stream replaces a sensor's current one only once the "
+                               "current one has been silent this long (a flood cannot take it over)")
+    update_block_points: int = Field(
+        32, ge=1, le=4096, description="ccd/map/updates sends the changed blocks of this many raster points a side")
+    update_compress: bool = Field(True, description="ccd/map/updates levels are zlib-compressed")
+    occupancy_unknown_i: float = Field(
+        0.5, ge=0, le=1, description="OccupancyGrid export: -1 (unknown) where I is at least this")
+
+
+class ViewerConfig(_Model):
+    """``ccd-server view``: the viewer beside the CCD (Foxglove bridge, MCAP recorder, web page)."""
+
+    foxglove: str = Field("127.0.0.1:8765", description="HOST:PORT of the Foxglove WebSocket server")
+    status_interval_s: float = Field(0.5, gt=0, description="how often ccd/status is queried")
+    snapshot_interval_s: float = Field(
+        2.0, gt=0, description="how often ccd/map is fetched for the layers the updates do not carry")
+    snapshot_retry_s: float = Field(0.5, gt=0, description="at most this often when an update was missed")
+    snapshot_max_duty: float = Field(
+        0.02, gt=0, le=1, description="ccd/map is asked at most this share of the time its reply takes "
+                                      "(the CCD builds it on its loop: a 2000 x 2000 map takes seconds)")
+    query_timeout_s: float = Field(
+        10.0, gt=0, description="the viewer's queries wait this long (a busy CCD builds a big map slowly)")
+    map_publish_interval_s: float = Field(0.2, gt=0, description="/map is sent at most this often")
+    map_max_duty: float = Field(
+        0.1, gt=0, le=1, description="building /map may take at most this share of the viewer's time "
+                                     "(a 2000 x 2000 map's grid is megabytes: it is then sent less often)")
+    record_map_interval_s: float = Field(1.0, gt=0, description="/map is recorded at most this often")
+    grid_max_points: int = Field(
+        250_000, ge=1, description="a bigger raster is shown decimated (every k-th point) in /map")
+    update_buffer: int = Field(64, ge=1, description="map updates kept to join a late snapshot")
+    robot_stale_s: float = Field(5.0, gt=0, description="a robot not heard of this long is no longer shown")
+    scene_repeat_s: float = Field(
+        1.0, gt=0, description="the scene topics are sent again this often, for late subscribers and seeks")
+    web_max_px: int = Field(
+        800, ge=16, le=8192, description="the web page's raster: the longer side block-averaged to at most this many pixels")
+    web_band_rows: int = Field(16, ge=1, description="the web page gets one changed rectangle per band of this many display rows")
+    web_heartbeat_s: float = Field(1.0, gt=0, description="a web page stream with nothing new gets a ping this often")
+    web_max_clients: int = Field(8, ge=1, description="web pages served at once (one event stream each)")
+    web_box_m: float = Field(0.4, gt=0, description="side of the box a click adds in the web page's obstacle mode")
+    web_max_box_m: float = Field(10.0, gt=0, description="the largest box side a web request may ask for")
+    web_max_body_bytes: int = Field(4096, ge=64, description="a web request body over this is refused")
 
 
 class ScenarioConfig(_Model):
@@ -328,6 +387,7 @@ class ScenarioConfig(_Model):
     network: NetworkConfig = Field(default_factory=NetworkConfig)
     nodes: NodesConfig = Field(default_factory=NodesConfig)
     ccd: CcdConfig = Field(default_factory=CcdConfig)
+    viewer: ViewerConfig = Field(default_factory=ViewerConfig)
 
     @model_validator(mode="after")
     def _cells_in_area(self) -> "ScenarioConfig":

@@ -14,10 +14,12 @@ Decoding errors raise ``MessageError``; the I/O layer counts and drops them.
 
 from __future__ import annotations
 
+import base64
 import json
 import re
 import struct
 import sys
+import zlib
 from enum import StrEnum
 from pathlib import Path
 from typing import Literal
@@ -63,6 +65,8 @@ class Keys:
         self.tile_sums_all = f"{p}/ccd/tiles/*/sums"
         self.tile_status_all = f"{p}/ccd/tiles/*/status"
         self.tile_workers_all = f"{p}/ccd/workers/*"
+        # the CCD's liveliness token, one per start: its last segment is the CCD's epoch
+        self.ccd_alive_all = f"{p}/ccd/alive/*"
 
     @staticmethod
     def _check(kind: str, ident: str) -> str:
@@ -96,6 +100,9 @@ class Keys:
     def robot_path(self, robot_id: str) -> str:
         return f"{self.prefix}/robots/{self._check('robot', robot_id)}/path"
 
+    def ccd_alive(self, epoch: str) -> str:
+        return f"{self.prefix}/ccd/alive/{self._check('ccd epoch', epoch)}"
+
     def tile_readings(self, tile_id: str, node_id: str) -> str:
         return f"{self.prefix}/tiles/{self._check('tile', tile_id)}/readings/{self._check('node', node_id)}"
 
@@ -120,8 +127,17 @@ class Keys:
         return str(key).rsplit("/", 1)[-1]
 
     def robot_of(self, key: str) -> str:
-        """The robot id in ``prefix/robots/{id}/...`` keys."""
-        return self._id_after(key, ("robots",), "robot")
+        """The robot id in ``prefix/robots/{id}/...`` keys, checked against ``ROBOT_ID_PATTERN``
+        (``MessageError`` otherwise: a key segment like ``r.odd`` names no robot we may answer)."""
+        return self._check("robot", self._id_after(key, ("robots",), "robot"))
+
+    def epoch_of(self, key: str) -> str:
+        """The CCD epoch in a ``prefix/ccd/alive/{epoch}`` token key (``MessageError`` otherwise)."""
+        parts = str(key).split("/")
+        pre = self.prefix.split("/")
+        if len(parts) != len(pre) + 3 or parts[:len(pre)] != pre or parts[len(pre):-1] != ["ccd", "alive"]:
+            raise MessageError(f"not a CCD token key: {key}")
+        return self._check("ccd epoch", parts[-1])
 
     def _id_after(self, key: str, levels: tuple[str, ...], kind: str) -> str:
         """The id in ``prefix/{levels}/{id}/...`` keys (at least one level after the id)."""
@@ -187,12 +203,16 @@ def decode_readings(payload: bytes | bytearray | memoryview) -> np.ndarray:
 
 
 def peek_reading_count(payload: bytes | bytearray | memoryview) -> int | None:
-    """The count a batch header claims, or None when the header is unreadable (for accounting)."""
+    """The count a batch header claims, bounded by the records the payload can hold (a 12-byte
+    header claiming 2**32 - 1 readings counts 0), or None when the header is unreadable. For
+    accounting: no header may make the counters lie by more than its own payload's size."""
     buf = memoryview(payload)
     if len(buf) < READINGS_HEADER_SIZE:
         return None
     magic, _v, _f, _r, count = _HEADER.unpack_from(buf, 0)
-    return int(count) if magic == READINGS_MAGIC else None
+    if magic != READINGS_MAGIC:
+        return None
+    return min(int(count), (len(buf) - READINGS_HEADER_SIZE) // READING_SIZE)
 
 
 # --------------------------------------------------------------------------------------------
@@ -323,6 +343,10 @@ class CcdStatus(Message):
     A tiled CCD (``run --tiles``) lists its workers in ``tiles`` and sums their counters here;
     a reading of a sensor whose cone crosses a tile border reaches, and is counted by, each
     tile it concerns.
+    ``messages_malformed`` counts JSON messages that failed validation, by key class
+    (``sensors``, ``pose``, ``goal``, ...); ``messages_refused`` well-formed ones the CCD would
+    not take, by ``class:reason`` (e.g. ``sensors:no_token``, ``goal:radius_too_large``);
+    ``task_restarts`` how often each supervised long-running task died and was restarted.
     """
 
     map_version: int
@@ -341,6 +365,9 @@ class CcdStatus(Message):
     robots: list[str] = Field(default_factory=list)
     rejected_reasons: dict[str, int] = Field(default_factory=dict)
     tiles: list[TileSummary] = Field(default_factory=list)
+    messages_malformed: dict[str, int] = Field(default_factory=dict)
+    messages_refused: dict[str, int] = Field(default_factory=dict)
+    task_restarts: dict[str, int] = Field(default_factory=dict)
 
 
 class TileInfo(Message):
@@ -356,13 +383,15 @@ class Tiling(Message):
     With no ``tiles`` (a single-process CCD) nodes publish on ``{prefix}/readings/{node_id}``.
     Otherwise each sensor's readings go to every tile its cone's bounding box meets, on
     ``{prefix}/tiles/{tile_id}/readings/{node_id}``; ``raster_shape`` lets a node check that it
-    runs the CCD's scenario.
+    runs the CCD's scenario. ``ccd_epoch`` names the sending CCD's start: nodes follow a tiling
+    only while ``{prefix}/ccd/alive/{ccd_epoch}`` is a live token (docs/PROTOCOL.md §9).
     """
 
     spec: str
     raster_shape: list[int] = Field(min_length=2, max_length=2)
     tiles: list[TileInfo] = Field(default_factory=list)
     stamp: float
+    ccd_epoch: str | None = Field(None, pattern=NODE_ID_PATTERN)
 
 
 class RobotDiscs(Message):
@@ -389,10 +418,19 @@ class TileSummary(Message):
 
 
 class MapUpdate(Message):
-    """``{prefix}/ccd/map/updates``: a changed rectangle of the safe set, for viewers.
+    """``{prefix}/ccd/map/updates``: what changed in the safe set since the previous update.
 
-    ``region`` is ``[row0, row1, col0, col1]`` (half-open raster indices, row 0 = top);
-    ``safe_u8_b64`` is the base64 of ``round(S * 255)`` as uint8, row-major over the region.
+    The sender keeps the 8-bit safe raster ``round(S * 255)`` it last described. Each update
+    carries only the blocks whose 8-bit levels differ from it (``rects``, half-open
+    ``[row0, row1, col0, col1]``, row 0 = top), so a 2000 x 2000 raster costs what changed, not
+    its bounding box. ``region`` is the bounding rectangle of ``rects``. ``safe_u8_b64`` is the
+    base64 of the rects' uint8 levels, rect after rect, each row-major, zlib-compressed when
+    ``encoding`` is ``"u8+zlib"``; no rects (``region`` ``[0, 0, 0, 0]``) when the map changed
+    but no level did, so viewers still learn the version. ``base_version`` is the ``map_version`` of the update (or of
+    the sender's first reference) these differences apply on top of: a viewer at exactly that
+    version, or later, is exact after applying; one behind it missed an update and fetches the
+    ``ccd/map`` snapshot (docs/PROTOCOL.md §6). Without ``rects`` the whole ``region`` is sent
+    (the first protocol's form) and without ``base_version`` nothing is known of the base.
     """
 
     map_version: int
@@ -401,6 +439,55 @@ class MapUpdate(Message):
     resolution_m: float
     safe_u8_b64: str
     stamp: float
+    base_version: int | None = Field(None, ge=0)
+    rects: list[list[int]] = Field(default_factory=list)
+    encoding: Literal["u8", "u8+zlib"] = "u8"
+
+    @classmethod
+    def of_patches(cls, *, map_version: int, base_version: int | None, shape, resolution_m: float,
+                   patches: list[tuple[list[int], np.ndarray]], stamp: float,
+                   compress: bool = True) -> "MapUpdate":
+        """An update from ``(rect, uint8 levels of that rect)`` pairs; none = the map changed
+        but no 8-bit level did (``region`` ``[0, 0, 0, 0]``: it only moves the version on)."""
+        rects = [[int(v) for v in rect] for rect, _ in patches]
+        for rect, levels in patches:
+            r0, r1, c0, c1 = rect
+            if np.shape(levels) != (r1 - r0, c1 - c0):
+                raise ConfigError(f"levels of shape {np.shape(levels)} do not fit rect {rect}")
+        raw = b"".join(np.ascontiguousarray(lv, dtype=np.uint8).tobytes() for _, lv in patches)
+        data = zlib.compress(raw, 1) if compress else raw
+        region = ([min(r[0] for r in rects), max(r[1] for r in rects),
+                   min(r[2] for r in rects), max(r[3] for r in rects)] if rects else [0, 0, 0, 0])
+        return cls(map_version=int(map_version), base_version=base_version, region=region,
+                   shape=[int(v) for v in shape], resolution_m=float(resolution_m),
+                   rects=rects, encoding="u8+zlib" if compress else "u8",
+                   safe_u8_b64=base64.b64encode(data).decode("ascii"), stamp=float(stamp))
+
+    def patches(self) -> list[tuple[list[int], np.ndarray]]:
+        """The ``(rect, uint8 levels)`` pairs; ``MessageError`` when they do not fit ``shape``."""
+        rects = self.rects or ([self.region] if self.region != [0, 0, 0, 0] else [])
+        rows, cols = self.shape
+        try:
+            data = base64.b64decode(self.safe_u8_b64, validate=True)
+            if self.encoding == "u8+zlib":
+                data = zlib.decompress(data)
+        except (ValueError, zlib.error) as err:
+            raise MessageError(f"MapUpdate: safe_u8_b64 does not decode: {err}") from None
+        out, pos = [], 0
+        for rect in rects:
+            if len(rect) != 4:
+                raise MessageError(f"MapUpdate: rect {rect} is not [row0, row1, col0, col1]")
+            r0, r1, c0, c1 = rect
+            if not (0 <= r0 <= r1 <= rows and 0 <= c0 <= c1 <= cols):
+                raise MessageError(f"MapUpdate: rect {rect} is outside the raster {self.shape}")
+            n = (r1 - r0) * (c1 - c0)
+            if pos + n > len(data):
+                raise MessageError("MapUpdate: fewer levels than the rects need")
+            out.append((list(rect), np.frombuffer(data, np.uint8, n, pos).reshape(r1 - r0, c1 - c0)))
+            pos += n
+        if pos != len(data):
+            raise MessageError(f"MapUpdate: {len(data) - pos} levels more than the rects need")
+        return out
 
 
 class Pose(Message):
@@ -455,7 +542,9 @@ class PathMsg(Message):
     """``{prefix}/robots/{robot_id}/path``, CCD -> robot.
 
     ``reason`` is a ``PlanReason``. An empty ``waypoints`` list comes with ``reason = "no_path"``
-    and a ``detail`` from ``NoPathDetail``.
+    and a ``detail`` from ``NoPathDetail``. ``ccd_epoch`` is the sending CCD's per-start random
+    id (its token ``{prefix}/ccd/alive/{ccd_epoch}``); ``plan_id`` increases within an epoch
+    only. Robots take plans only from the live CCD they follow (docs/PROTOCOL.md §7).
     """
 
     plan_id: int = Field(ge=0)
@@ -465,6 +554,7 @@ class PathMsg(Message):
     reason: PlanReason
     stamp: float
     detail: str | None = None
+    ccd_epoch: str | None = Field(None, pattern=NODE_ID_PATTERN)
 
 
 JSON_MESSAGES: dict[str, type[Message]] = {

@@ -17,6 +17,8 @@ from __future__ import annotations
 import io
 import logging
 import time
+import zipfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,11 +62,19 @@ class MapCore:
     whose cones miss the tile are rejected as ``not_in_tile``, and there is no baseline."""
 
     def __init__(self, cfg: ScenarioConfig, *, with_baselines: bool = True,
-                 tile: Tile | None = None) -> None:
+                 tile: Tile | None = None, clock: Callable[[], float] | None = None) -> None:
+        """``clock`` (the services pass ``time.time``) enables the stamp checks against the
+        CCD's clock (``bad_stamp`` ahead of it, ``stale_stamp`` older than the window);
+        offline replays of old stamps leave it None."""
         self.cfg = cfg
         self.grid = Grid.from_config(cfg.area)
         self.sensors = scenario_sensors(cfg)
-        self.registry = SensorRegistry(self.sensors, cfg.ccd.placement_tolerance_m)
+        self.clock = clock
+        self.registry = SensorRegistry(
+            self.sensors, cfg.ccd.placement_tolerance_m, seq_window=cfg.ccd.seq_window,
+            resync_confirm=cfg.ccd.seq_resync_confirm, resync_silence_s=cfg.ccd.seq_resync_silence_s,
+            future_tolerance_s=cfg.ccd.future_stamp_tolerance_s,
+            max_age_s=cfg.aggregation.window_s)
         self.tile = tile
         if tile is None:
             self.map = FuzzyMap(self.grid, self.sensors, cfg.sensor_model, cfg.aggregation)
@@ -87,8 +97,11 @@ class MapCore:
         return self.map.version
 
     # ---- nodes ---------------------------------------------------------------------------------
-    def on_announcement(self, ann: SensorAnnouncement) -> AnnounceResult:
-        res = self.registry.announce(ann)
+    def on_announcement(self, ann: SensorAnnouncement, key_node_id: str | None = None) -> AnnounceResult:
+        res = self.registry.announce(ann, key_node_id)
+        if res.refused is not None:
+            log.warning("node %s: announcement refused (%s)", ann.node_id, res.refused)
+            return res
         for sid, why in res.rejected:
             log.warning("node %s: placement of sensor %d rejected: %s", ann.node_id, sid, why)
         if res.accepted:
@@ -96,7 +109,9 @@ class MapCore:
         return res
 
     def on_node_alive(self, node_id: str) -> None:
-        self.registry.node_alive(node_id)
+        res = self.registry.node_alive(node_id)
+        if res is not None and res.accepted:
+            log.info("node %s: %d sensors accepted (announced before its token)", node_id, len(res.accepted))
 
     def on_node_dead(self, node_id: str) -> DirtyRegion:
         """Forget a dead node's sensors: their area returns to indeterminate, never stays safe."""
@@ -148,9 +163,10 @@ class MapCore:
                 continue
             c.received += int(records.shape[0])
             per_node.setdefault(node_id, []).append(records)
+        now = self.clock() if self.clock is not None else None
         for node_id, chunks in per_node.items():
             records = chunks[0] if len(chunks) == 1 else np.concatenate(chunks)
-            v = self.registry.validate(node_id, records)
+            v = self.registry.validate(node_id, records, now)
             c.reject(v.rejected)
             c.lost += v.lost
             index, range_m, stamp = v.index, v.range_m, v.stamp
@@ -188,7 +204,9 @@ class MapCore:
         self.robot_discs = np.asarray(discs, dtype=np.float64).reshape(-1, 3)
 
     # ---- views -----------------------------------------------------------------------------------
-    def status(self, pending: int = 0, robots: list[str] | None = None) -> CcdStatus:
+    def status(self, pending: int = 0, robots: list[str] | None = None, **guard) -> CcdStatus:
+        """``guard``: the shell's ``messages_malformed``, ``messages_refused`` and
+        ``task_restarts`` (``CcdStatus`` fields)."""
         c = self.counters
         return CcdStatus(
             map_version=self.version,
@@ -206,6 +224,7 @@ class MapCore:
             uptime_s=time.time() - self.started,
             robots=robots or [],
             rejected_reasons=dict(c.rejected_reasons),
+            **guard,
         )
 
     def arrays(self) -> dict[str, np.ndarray]:
@@ -222,7 +241,8 @@ class MapCore:
 
 def map_arrays(cfg: ScenarioConfig, grid: Grid, fmap: FuzzyMap, logodds: LogOddsGrid | None,
                truth: np.ndarray) -> dict[str, np.ndarray]:
-    """Everything a map file holds, all 2-D arrays on the fine raster (row 0 = top)."""
+    """Everything a map file holds, all 2-D arrays on the fine raster (row 0 = top) except
+    ``occupancy_grid``, which follows ROS (row 0 = bottom, docs/PROTOCOL.md §6)."""
     sets = fmap.sets()
     out = {name: np.asarray(getattr(sets, name), dtype=np.float64) for name in "EOAISU"}
     out["cell_id"] = grid.cell_id_raster()
@@ -238,10 +258,23 @@ def map_arrays(cfg: ScenarioConfig, grid: Grid, fmap: FuzzyMap, logodds: LogOdds
     out["resolution_m"] = np.asarray(grid.resolution_m)
     out["safe_threshold"] = np.asarray(cfg.planner.safe_threshold)
     out["robot_radius_m"] = np.asarray(cfg.robot.radius_m)
+    # ROS nav_msgs/OccupancyGrid layout (REP-103 frame "map", origin = the area's bottom-left
+    # corner, yaw 0): row 0 at the origin, 0..100 = round(100 * U), -1 where I says unknown
+    occ = np.rint(100.0 * np.clip(out["U"], 0.0, 1.0)).astype(np.int8)
+    occ[out["I"] >= cfg.ccd.occupancy_unknown_i] = -1
+    out["occupancy_grid"] = np.ascontiguousarray(occ[::-1])
+    out["origin_m"] = np.zeros(3)  # x, y, yaw of the grid's first point's outer corner
+    out["frame_id"] = np.asarray("map")
     return out
 
 
 def npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    """The arrays as an NPZ file (what ``np.savez_compressed`` writes, ``np.load`` reads), at
+    deflate level 1: the CCD builds it on its event loop, and a 2000 x 2000 map at the default
+    level 6 holds the loop about three times as long for a file only a little smaller."""
     buf = io.BytesIO()
-    np.savez_compressed(buf, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as allow_pickle
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, arr in arrays.items():
+            with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
     return buf.getvalue()

@@ -18,6 +18,13 @@ the current path's corridor, ``cheaper_path`` when it happened elsewhere); for a
 to its goal gets an empty ``no_path`` plan. Sensor noise therefore does not make the plan
 flicker. Reasons are :class:`~wsn_common.protocol.PlanReason` members, no-path details
 :class:`~wsn_common.protocol.NoPathDetail` members.
+
+Trust. Every plan carries the CCD's epoch (``ccd_epoch``); plan ids increase within it. A goal
+declaring a radius above ``ccd.max_robot_radius_m`` is refused (one fake robot must not make
+every goal lethal), ``pose_refusal`` says which poses the service must not take (outside the
+area, stamped too far ahead or older than the robot timeout), and ``expire`` drops the robots
+heard nothing from for ``ccd.robot_timeout_s``, so a robot that announced itself once does not
+block the others for ever.
 """
 
 from __future__ import annotations
@@ -57,12 +64,15 @@ class RobotTrack:
     last_plan_t: float = -1e18
     last_sent_t: float = -1e18
     last_msg: PathMsg | None = None
+    last_heard_t: float = -1e18  # CCD time of its last pose or goal
 
 
 class Navigator:
-    def __init__(self, cfg: ScenarioConfig, grid: Grid) -> None:
+    def __init__(self, cfg: ScenarioConfig, grid: Grid, ccd_epoch: str | None = None) -> None:
+        """``ccd_epoch``: the CCD start's id that every plan carries (None: no id, tests)."""
         self.cfg = cfg
         self.grid = grid
+        self.ccd_epoch = ccd_epoch
         self.S = np.zeros(grid.shape)  # unknown map: nothing is safe
         self.U = np.ones(grid.shape)
         self.robots: dict[str, RobotTrack] = {}
@@ -74,9 +84,16 @@ class Navigator:
             self.robots[robot_id] = RobotTrack(robot_id, self.cfg.robot.radius_m)
         return self.robots[robot_id]
 
-    def set_goal(self, robot_id: str, goal: Goal) -> None:
-        """A new goal: fresh cost field and planner. Raises PlanningError for a goal off the map."""
+    def set_goal(self, robot_id: str, goal: Goal, now: float | None = None) -> None:
+        """A new goal: fresh cost field and planner. Raises PlanningError for a goal off the map
+        or a ``radius_m`` above ``ccd.max_robot_radius_m``; ``now`` (CCD time) is when the
+        robot was last heard of."""
+        cap = self.cfg.ccd.max_robot_radius_m
+        if goal.radius_m is not None and goal.radius_m > cap:
+            raise PlanningError(f"radius_m {goal.radius_m} exceeds the CCD's limit of {cap} m")
         tr = self.track(robot_id)
+        if now is not None:
+            tr.last_heard_t = now
         if goal.cell is not None:
             if not 1 <= goal.cell <= self.grid.n_cells:
                 raise PlanningError(f"goal cell {goal.cell} is not in 1..{self.grid.n_cells}")
@@ -108,12 +125,38 @@ class Navigator:
         msg.detail = why
         return msg
 
-    def set_pose(self, robot_id: str, pose: Pose) -> None:
+    def pose_refusal(self, pose: Pose, now: float) -> str | None:
+        """Why a pose must not be taken (``"outside"``, ``"bad_stamp"``, ``"stale_stamp"``),
+        or None. ``now`` is the CCD's clock."""
+        if not self.grid.contains(pose.x, pose.y):
+            return "outside"
+        if pose.stamp > now + self.cfg.ccd.future_stamp_tolerance_s:
+            return "bad_stamp"
+        if pose.stamp < now - self.cfg.ccd.robot_timeout_s:
+            return "stale_stamp"
+        return None
+
+    def set_pose(self, robot_id: str, pose: Pose, now: float | None = None) -> None:
         tr = self.track(robot_id)
         tr.pose = pose
+        if now is not None:
+            tr.last_heard_t = now
         for other in self.robots.values():
             if other.cost is not None:
                 self._apply_overlays(other)
+
+    def expire(self, now: float) -> list[str]:
+        """Forget the robots heard nothing from for ``ccd.robot_timeout_s``: they leave the
+        other robots' plans (their discs stop being obstacles). Returns their ids."""
+        limit = now - self.cfg.ccd.robot_timeout_s
+        gone = [rid for rid, tr in self.robots.items() if tr.last_heard_t < limit]
+        for rid in gone:
+            del self.robots[rid]
+        if gone:
+            for other in self.robots.values():
+                if other.cost is not None:
+                    self._apply_overlays(other)
+        return gone
 
     def _apply_overlays(self, tr: RobotTrack) -> None:
         cost = tr.cost
@@ -186,11 +229,11 @@ class Navigator:
             if tr.goal_xy is not None and wps:
                 wps[-1] = tr.goal_xy
             msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=wps,
-                          cost=float(plan.cost), reason=reason, stamp=now)
+                          cost=float(plan.cost), reason=reason, stamp=now, ccd_epoch=self.ccd_epoch)
         else:
             detail = plan.reason if isinstance(plan, NoPath) else NoPathDetail.NO_PLAN
             msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
-                          reason=PlanReason.NO_PATH, stamp=now, detail=detail)
+                          reason=PlanReason.NO_PATH, stamp=now, detail=detail, ccd_epoch=self.ccd_epoch)
         tr.last_msg = msg
         tr.last_sent_t = now
         return msg

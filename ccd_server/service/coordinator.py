@@ -76,8 +76,7 @@ class TiledMapService(MapFeed):
     ``sets(region)``, ``set_robot_discs``, ``map_listeners``, ``robot_ids``, ``status()``."""
 
     def __init__(self, cfg: ScenarioConfig, bus: Transport, layout: TileLayout) -> None:
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.bus = bus
         self.layout = layout
         self.keys = Keys(cfg.network.prefix)
@@ -105,7 +104,7 @@ class TiledMapService(MapFeed):
         self.bus.subscribe(k.tile_sums_all, lambda key, p: inbox.push(self._tile_message(TileSumsArrived, key, p)))
         self.bus.subscribe(k.tile_status_all, lambda key, p: inbox.push(self._tile_message(TileStatusArrived, key, p)))
         self.bus.subscribe(k.readings_all, self._on_unrouted)
-        self.bus.subscribe(k.sensors_all, lambda key, p: inbox.push(PlacementsArrived(p)))
+        self.bus.subscribe(k.sensors_all, lambda key, p: inbox.push(PlacementsArrived(key, p)))
         self.bus.subscribe(k.world_events_all, lambda key, p: inbox.push(WorldChanged()))
         self.bus.liveliness_subscribe(
             k.nodes_all, lambda key, alive: inbox.push(NodeLiveliness(k.last_segment(key), alive)))
@@ -113,8 +112,10 @@ class TiledMapService(MapFeed):
             k.tile_workers_all, lambda key, alive: inbox.push(WorkerLiveliness(k.last_segment(key), alive)))
         self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.to_npz), False))
         self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(lambda: self.status().to_bytes()), True))
-        self._tasks = [announce_tiling(self.bus, k, tiling_message(self.grid, self.layout), self.cfg.ccd.tiling_repeat_s),
-                       asyncio.create_task(self._map_updates_loop(), name="updates")]
+        tiling = tiling_message(self.grid, self.layout).model_copy(update={"ccd_epoch": self.ccd_epoch})
+        self._tasks = [announce_tiling(self.bus, k, tiling, self.cfg.ccd.tiling_repeat_s),
+                       self.guard.supervise("updates", self._map_updates_loop)]
+        self.bus.token(k.ccd_alive(self.ccd_epoch))  # last: whoever sees it finds the CCD up
         self._spawn(self._ask_placements, k.sensors_all)
         self._spawn(self._refresh_truth)
         log.info("tiled CCD up: %s tiles (%s) over raster %s", self.layout.spec,
@@ -163,6 +164,7 @@ class TiledMapService(MapFeed):
             try:
                 self._handle(msg)
             except (WsnError, ValueError) as err:  # ValueError: a codec's shape check
+                self.guard.count_malformed(type(msg).__name__)
                 log.warning("ignored a %s: %s", type(msg).__name__, err)
 
     def _handle(self, msg: object) -> None:
@@ -171,7 +173,9 @@ class TiledMapService(MapFeed):
         elif isinstance(msg, TileStatusArrived):
             self.worker_status[msg.tile_id] = CcdStatus.from_bytes(msg.payload)
         elif isinstance(msg, PlacementsArrived):
-            self.registry.announce(SensorAnnouncement.from_bytes(msg.payload))
+            res = self.registry.announce(SensorAnnouncement.from_bytes(msg.payload), self.keys.last_segment(msg.key))
+            if res.refused is not None:
+                self.guard.count_refused("sensors", res.refused)
         elif isinstance(msg, NodeLiveliness):
             if msg.alive:
                 self.registry.node_alive(msg.node_id)
@@ -224,8 +228,8 @@ class TiledMapService(MapFeed):
 
     # ---- background queries -------------------------------------------------------------------
     def _ask_placements(self, selector: str) -> None:
-        for _key, payload in self.bus.get(selector, self.cfg.network.query_timeout_s):
-            self._inbox.push(PlacementsArrived(payload))
+        for key, payload in self.bus.get(selector, self.cfg.network.query_timeout_s):
+            self._inbox.push(PlacementsArrived(key, payload))
 
     def _ask_sums(self, tile_id: str) -> None:
         """Executor: a worker's whole tile (it waits up to ``ccd.query_reply_timeout_s`` for its
@@ -270,7 +274,16 @@ class TiledMapService(MapFeed):
             readings_dropped=totals["dropped"], readings_lost=totals["lost"],
             readings_pending=totals["pending"], batches_malformed=malformed,
             uptime_s=time.time() - self.started, robots=self.robot_ids(), rejected_reasons=reasons,
-            tiles=tiles)
+            tiles=tiles, **self._guard_fields())
+
+    def _guard_fields(self) -> dict[str, dict[str, int]]:
+        """The coordinator's own guard counts plus its workers' (by key class)."""
+        out = self.guard.status_fields()
+        for st in self.worker_status.values():
+            for name in out:
+                for k, v in getattr(st, name).items():
+                    out[name][k] = out[name].get(k, 0) + v
+        return out
 
     def to_npz(self) -> bytes:
         """The map file of the stitched map (no log-odds baseline: workers do not keep one)."""

@@ -42,8 +42,7 @@ class MapCoreFeed(MapFeed):
     then declares its own keys, subscribing its readings key to ``_on_readings_sample``."""
 
     def __init__(self, cfg: ScenarioConfig, bus: Transport, core: MapCore) -> None:
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.bus = bus
         self.keys = Keys(cfg.network.prefix)
         self.core = core
@@ -62,10 +61,10 @@ class MapCoreFeed(MapFeed):
                                     on_overflow=self._refused.append)
         self._control = AsyncInbox(self._loop, self._on_control)
         k = self.keys
-        self.bus.subscribe(k.sensors_all, lambda key, payload: self._control.push(PlacementsArrived(payload)))
+        self.bus.subscribe(k.sensors_all, lambda key, payload: self._control.push(PlacementsArrived(key, payload)))
         self.bus.liveliness_subscribe(
             k.nodes_all, lambda key, alive: self._control.push(NodeLiveliness(k.last_segment(key), alive)))
-        self._tasks.append(asyncio.create_task(self._expire_loop(), name="expire"))
+        self._tasks.append(self.guard.supervise("expire", self._expire_loop))
         # a CCD that starts after the nodes learns their placements by asking
         self._spawn(self._ask_placements, k.sensors_all)
 
@@ -94,7 +93,8 @@ class MapCoreFeed(MapFeed):
         self.core.set_robot_discs(discs)
 
     def status(self) -> CcdStatus:
-        return self.core.status(pending=self.pending_readings(), robots=self.robot_ids())
+        return self.core.status(pending=self.pending_readings(), robots=self.robot_ids(),
+                                **self.guard.status_fields())
 
     def pending_readings(self) -> int:
         """Readings (by header) that arrived and are not yet counted by the core."""
@@ -139,9 +139,14 @@ class MapCoreFeed(MapFeed):
         """One control message; a subclass handles its own types and passes the rest here."""
         if isinstance(msg, PlacementsArrived):
             try:
-                self.core.on_announcement(SensorAnnouncement.from_bytes(msg.payload))
+                ann = SensorAnnouncement.from_bytes(msg.payload)
             except MessageError as err:
+                self.guard.count_malformed("sensors")
                 log.warning("ignored a malformed sensor announcement: %s", err)
+                return
+            res = self.core.on_announcement(ann, self.keys.last_segment(msg.key))
+            if res.refused is not None:
+                self.guard.count_refused("sensors", res.refused)
         elif isinstance(msg, NodeLiveliness):
             if msg.alive:
                 self.core.on_node_alive(msg.node_id)
@@ -153,8 +158,8 @@ class MapCoreFeed(MapFeed):
 
     def _ask_placements(self, selector: str) -> None:
         """Executor: a CCD that starts after the nodes (or a node that just appeared) is asked."""
-        for _key, payload in self.bus.get(selector, self.cfg.network.query_timeout_s):
-            self._control.push(PlacementsArrived(payload))
+        for key, payload in self.bus.get(selector, self.cfg.network.query_timeout_s):
+            self._control.push(PlacementsArrived(key, payload))
 
     async def _expire_loop(self) -> None:
         period = self.cfg.ccd.expire_interval_s

@@ -13,8 +13,10 @@ import numpy as np
 
 @dataclass(frozen=True)
 class PlacementsArrived:
-    """A node's ``sensors/{node}`` announcement (published, or a reply to our query)."""
+    """A node's ``sensors/{node}`` announcement (published, or a reply to our query); ``key``
+    names the node the payload must speak for."""
 
+    key: str
     payload: bytes
 
 

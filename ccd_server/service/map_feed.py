@@ -10,9 +10,10 @@ reply on the loop, and run blocking queries in the executor. ``MapFeed`` holds t
 from __future__ import annotations
 
 import asyncio
-import base64
+import logging
+import secrets
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Protocol
 
 import numpy as np
@@ -22,6 +23,51 @@ from wsn_common.geometry import Grid
 from wsn_common.protocol import MapUpdate
 from wsn_common.regions import DirtyRegion
 
+log = logging.getLogger("ccd_server.service")
+
+
+class TaskGuard:
+    """What the CCD's shells tell ``ccd/status`` about the messages and tasks they survived.
+
+    ``supervise`` runs a long-running coroutine as a task that, when it dies of anything but
+    cancellation, is logged with its traceback, counted in ``restarts`` and started again after
+    ``restart_delay_s``: one bad message must never silently stop the navigation or the expiry.
+    ``malformed`` counts JSON messages that failed validation, ``refused`` well-formed ones
+    that were not taken, both by key class (``CcdStatus.messages_malformed`` /
+    ``messages_refused``)."""
+
+    def __init__(self, restart_delay_s: float) -> None:
+        self.restart_delay_s = restart_delay_s
+        self.restarts: dict[str, int] = {}
+        self.malformed: dict[str, int] = {}
+        self.refused: dict[str, int] = {}
+
+    def supervise(self, name: str, run: Callable[[], Awaitable[None]]) -> asyncio.Task:
+        async def forever() -> None:
+            while True:
+                try:
+                    await run()
+                    return
+                except asyncio.CancelledError:
+                    raise
+                except Exception:
+                    self.restarts[name] = self.restarts.get(name, 0) + 1
+                    log.exception("task %s died (restart %d)", name, self.restarts[name])
+                    await asyncio.sleep(self.restart_delay_s)
+        return asyncio.create_task(forever(), name=name)
+
+    def count_malformed(self, key_class: str) -> None:
+        self.malformed[key_class] = self.malformed.get(key_class, 0) + 1
+
+    def count_refused(self, key_class: str, reason: str) -> None:
+        k = f"{key_class}:{reason}"
+        self.refused[k] = self.refused.get(k, 0) + 1
+
+    def status_fields(self) -> dict[str, dict[str, int]]:
+        """The ``CcdStatus`` fields this guard fills."""
+        return {"messages_malformed": dict(self.malformed), "messages_refused": dict(self.refused),
+                "task_restarts": dict(self.restarts)}
+
 
 class NavigableMap(Protocol):
     """What the navigation service reads of a map service (whole-map or tiled coordinator)."""
@@ -29,6 +75,8 @@ class NavigableMap(Protocol):
     grid: Grid
     map_listeners: list[Callable[[DirtyRegion], None]]
     robot_ids: Callable[[], list[str]]
+    ccd_epoch: str
+    guard: TaskGuard
 
     @property
     def version(self) -> int: ...
@@ -40,11 +88,19 @@ class NavigableMap(Protocol):
 
 class MapFeed:
     """The shell plumbing map services share. A subclass sets ``cfg`` and provides ``grid``,
-    ``version`` and ``sets(region)``; ``_update_pub`` is where ``_map_updates_loop`` publishes."""
+    ``version`` and ``sets(region)``; ``_update_pub`` is where ``_map_updates_loop`` publishes.
+
+    ``ccd_epoch`` is this start's random id: the CCD (not a tile worker) declares it as its
+    token ``{prefix}/ccd/alive/{epoch}`` and stamps its plans and tiling with it, so robots and
+    nodes follow only a live CCD and a restarted CCD is a new stream (docs/PROTOCOL.md §7).
+    ``guard`` supervises the long-running tasks and counts the messages refused."""
 
     cfg: ScenarioConfig
 
-    def __init__(self) -> None:
+    def __init__(self, cfg: ScenarioConfig) -> None:
+        self.cfg = cfg
+        self.ccd_epoch = secrets.token_hex(8)
+        self.guard = TaskGuard(cfg.ccd.task_restart_delay_s)
         self.map_listeners: list[Callable[[DirtyRegion], None]] = []
         self.robot_ids: Callable[[], list[str]] = lambda: []
         self._pending_update = DirtyRegion.none()
@@ -62,14 +118,20 @@ class MapFeed:
             fn(dirty)
 
     async def _map_updates_loop(self) -> None:
-        """``ccd/map/updates``: what changed, at most every ``ccd.update_publish_interval_s``."""
-        period = self.cfg.ccd.update_publish_interval_s
+        """``ccd/map/updates``: the blocks whose 8-bit safe levels changed since the previous
+        update, at most every ``ccd.update_publish_interval_s``. ``sent`` is the raster the
+        viewers were last told (docs/PROTOCOL.md §6), ``base`` its version."""
+        ccd = self.cfg.ccd
+        sent = quantise_safe(self.sets(DirtyRegion.full(self.grid.shape)).S)
+        base = self.version
         while True:
-            await asyncio.sleep(period)
+            await asyncio.sleep(ccd.update_publish_interval_s)
             region, self._pending_update = self._pending_update, DirtyRegion.none()
             if not region.is_empty:
-                msg = map_update(self.version, region, self.grid, self.sets(region).S)
+                msg = map_update(self.version, base, region, self.grid, self.sets(region).S, sent,
+                                 block_points=ccd.update_block_points, compress=ccd.update_compress)
                 self._update_pub.put(msg.to_bytes())
+                base = msg.map_version
 
     def _in_loop(self, fn: Callable[[], bytes]) -> bytes:
         """Run ``fn`` on the event loop and wait for it (at most ``ccd.query_reply_timeout_s``):
@@ -95,12 +157,50 @@ class MapFeed:
                 pass
 
 
-def map_update(version: int, region: DirtyRegion, grid: Grid, S: np.ndarray) -> MapUpdate:
-    """The ``ccd/map/updates`` message: the safe set of ``region`` as 8-bit levels."""
-    return MapUpdate(map_version=version, region=region.as_list(), shape=list(grid.shape),
-                     resolution_m=grid.resolution_m,
-                     safe_u8_b64=base64.b64encode(np.round(S * 255).astype(np.uint8).tobytes()).decode(),
-                     stamp=time.time())
+def quantise_safe(S: np.ndarray) -> np.ndarray:
+    """``round(S * 255)`` as uint8: the levels ``ccd/map/updates`` carry."""
+    return np.round(np.clip(S, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-__all__ = ["MapFeed", "NavigableMap", "map_update"]
+def map_update(version: int, base_version: int, region: DirtyRegion, grid: Grid, S: np.ndarray,
+               sent: np.ndarray, *, block_points: int = 32, compress: bool = True) -> MapUpdate:
+    """The ``ccd/map/updates`` message for the change ``S`` (the sets' S over ``region``) makes
+    to ``sent`` (the full 8-bit raster last described, updated in place): the blocks of
+    ``block_points`` a side, aligned to the raster, whose levels differ, with horizontally
+    adjacent changed blocks joined into one rectangle; none when no level changed (the update
+    then only tells viewers the version)."""
+    new = quantise_safe(S)
+    rows, cols = grid.shape
+    b = int(block_points)
+    ar0, ac0 = (region.row0 // b) * b, (region.col0 // b) * b
+    ar1, ac1 = min(rows, -(-region.row1 // b) * b), min(cols, -(-region.col1 // b) * b)
+    cur = sent[ar0:ar1, ac0:ac1].copy()
+    inner = (slice(region.row0 - ar0, region.row1 - ar0), slice(region.col0 - ac0, region.col1 - ac0))
+    changed = np.zeros(cur.shape, dtype=bool)
+    changed[inner] = new != cur[inner]
+    cur[inner] = new
+    nbr, nbc = -(-cur.shape[0] // b), -(-cur.shape[1] // b)
+    padded = np.zeros((nbr * b, nbc * b), dtype=bool)
+    padded[:cur.shape[0], :cur.shape[1]] = changed
+    blocks = np.asarray(padded.reshape(nbr, b, nbc, b).any(axis=(1, 3)))
+    patches = []
+    for i in range(nbr):
+        j = 0
+        while j < nbc:
+            if not blocks[i, j]:
+                j += 1
+                continue
+            k = j
+            while k < nbc and blocks[i, k]:
+                k += 1
+            r0, r1 = i * b, min((i + 1) * b, cur.shape[0])
+            c0, c1 = j * b, min(k * b, cur.shape[1])
+            patches.append(([ar0 + r0, ar0 + r1, ac0 + c0, ac0 + c1], cur[r0:r1, c0:c1]))
+            j = k
+    sent[ar0:ar1, ac0:ac1] = cur
+    return MapUpdate.of_patches(map_version=version, base_version=base_version, shape=grid.shape,
+                                resolution_m=grid.resolution_m, patches=patches, stamp=time.time(),
+                                compress=compress)
+
+
+__all__ = ["MapFeed", "NavigableMap", "TaskGuard", "map_update", "quantise_safe"]

@@ -8,8 +8,8 @@ publish on their own key, and (simulation only) keeps the nodes' world as ground
 
 from __future__ import annotations
 
-import asyncio
 import logging
+import time
 
 from ccd_server.mapping.map_core import MapCore
 from ccd_server.service.core_feed import MapCoreFeed
@@ -26,7 +26,7 @@ class MapService(MapCoreFeed):
     """The whole map in one process (``ccd-server run`` without ``--tiles``)."""
 
     def __init__(self, cfg: ScenarioConfig, bus: Transport, *, with_baselines: bool = True) -> None:
-        super().__init__(cfg, bus, MapCore(cfg, with_baselines=with_baselines))
+        super().__init__(cfg, bus, MapCore(cfg, with_baselines=with_baselines, clock=time.time))
 
     async def start(self) -> None:
         await super().start()
@@ -36,8 +36,10 @@ class MapService(MapCoreFeed):
         self.bus.subscribe(k.world_events_all, lambda key, payload: self._control.push(WorldChanged()))
         self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.core.to_npz), False))
         self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(self._status_bytes), True))
-        self._tasks += [announce_tiling(self.bus, k, untiled_message(self.core.grid), self.cfg.ccd.tiling_repeat_s),
-                        asyncio.create_task(self._map_updates_loop(), name="updates")]
+        tiling = untiled_message(self.core.grid).model_copy(update={"ccd_epoch": self.ccd_epoch})
+        self._tasks += [announce_tiling(self.bus, k, tiling, self.cfg.ccd.tiling_repeat_s),
+                        self.guard.supervise("updates", self._map_updates_loop)]
+        self.bus.token(k.ccd_alive(self.ccd_epoch))  # last: whoever sees it finds the CCD up
         self._spawn(self._refresh_truth)
         log.info("map service up: %d sensors configured, raster %s", len(self.core.sensors), self.core.grid.shape)
 

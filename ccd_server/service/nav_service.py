@@ -4,6 +4,12 @@ All planning logic lives in ``navigation.Navigator``; this module only moves mes
 changes are accumulated as one dirty rectangle and handed to the navigator on each tick, so a
 burst of readings costs one cost-field diff, and plans go out at most once per
 ``planner.replan_min_interval_s`` per robot.
+
+No message can stop it: the robot id is checked at the key (a goal on ``robots/r.odd/goal``
+is refused and counted, never answered on a key that cannot exist), malformed and refused
+messages are counted in ``ccd/status`` by key class, and the loop runs under the map
+service's ``TaskGuard``: if it dies anyway it is logged, restarted and counted
+(``task_restarts``). Plans carry the map service's ``ccd_epoch``.
 """
 
 from __future__ import annotations
@@ -49,7 +55,8 @@ class NavService:
         self.bus = bus
         self.maps = maps
         self.keys = Keys(cfg.network.prefix)
-        self.nav = Navigator(cfg, maps.grid)
+        self.nav = Navigator(cfg, maps.grid, maps.ccd_epoch)
+        self.guard = maps.guard
         self._dirty = DirtyRegion.full(maps.grid.shape)
         self._pubs: dict[str, object] = {}
         self._task: asyncio.Task | None = None
@@ -64,7 +71,7 @@ class NavService:
         self.bus.subscribe(k.robot_goal_all, lambda key, p: inbox.push(GoalArrived(key, p)))
         self.maps.map_listeners.append(self._on_map)
         self.maps.robot_ids = lambda: sorted(self.nav.robots)
-        self._task = asyncio.create_task(self._loop(), name="nav")
+        self._task = self.guard.supervise("nav", self._loop)
 
     async def stop(self) -> None:
         if self._task is not None:
@@ -81,25 +88,40 @@ class NavService:
 
     def _on_messages(self, items: list) -> None:
         poses_changed = False
+        now = time.time()
         for msg in items:
+            kind = "pose" if isinstance(msg, PoseArrived) else "goal"
             try:
                 rid = self.keys.robot_of(msg.key)
+            except MessageError as err:
+                self.guard.count_refused(kind, "bad_robot_id")
+                log.warning("ignored a %s on %s: %s", kind, msg.key, err)
+                continue
+            try:
                 if isinstance(msg, PoseArrived):
-                    self.nav.set_pose(rid, Pose.from_bytes(msg.payload))
+                    pose = Pose.from_bytes(msg.payload)
+                    why = self.nav.pose_refusal(pose, now)
+                    if why is not None:
+                        self.guard.count_refused("pose", why)
+                        log.debug("robot %s: pose refused (%s)", rid, why)
+                        continue
+                    self.nav.set_pose(rid, pose, now)
                     poses_changed = True
                 else:
                     goal = Goal.from_bytes(msg.payload)
                     self._sync_map()
                     try:
-                        self.nav.set_goal(rid, goal)
+                        self.nav.set_goal(rid, goal, now)
                     except PlanningError as err:  # a well-formed goal we cannot plan to: say so
+                        self.guard.count_refused("goal", "refused")
                         log.warning("robot %s: goal refused: %s", rid, err)
-                        refusal = self.nav.refuse_goal(rid, str(err), time.time(), self.maps.version)
+                        refusal = self.nav.refuse_goal(rid, str(err), now, self.maps.version)
                         self._publisher(rid).put(refusal.to_bytes())
                         continue
                     log.info("robot %s: new goal %s", rid, self.nav.robots[rid].goal_xy)
             except (MessageError, ValueError) as err:
                 self.malformed += 1
+                self.guard.count_malformed(kind)
                 log.warning("ignored a %s on %s: %s", type(msg).__name__, msg.key, err)
         if poses_changed:
             self.maps.set_robot_discs(self.nav.robot_discs())
@@ -120,6 +142,11 @@ class NavService:
             await asyncio.sleep(self.cfg.ccd.nav_tick_s)
             self._sync_map()
             now = time.time()
+            gone = self.nav.expire(now)
+            if gone:
+                log.warning("robots %s went silent for %.1f s: they leave the plans", gone,
+                            self.cfg.ccd.robot_timeout_s)
+                self.maps.set_robot_discs(self.nav.robot_discs())
             for rid, msg in self.nav.due(now, self.maps.version):
                 self._publisher(rid).put(msg.to_bytes())
                 if msg.reason != "refresh":

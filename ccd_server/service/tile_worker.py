@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import time
 
 import numpy as np
 
@@ -33,7 +34,7 @@ class TileWorkerService(MapCoreFeed):
     """One tile of the map (no baseline); its sums and status go to the coordinator."""
 
     def __init__(self, cfg: ScenarioConfig, bus: Transport, tile: Tile) -> None:
-        super().__init__(cfg, bus, MapCore(cfg, with_baselines=False, tile=tile))
+        super().__init__(cfg, bus, MapCore(cfg, with_baselines=False, tile=tile, clock=time.time))
         self.tile = tile
         self._status_pub = None
 
@@ -47,7 +48,7 @@ class TileWorkerService(MapCoreFeed):
         self.bus.queryable(k.tile_sums(tid), lambda key, params: (self._in_loop(self._all_sums), False))
         self.bus.queryable(k.tile_status(tid), lambda key, params: (self._in_loop(self._status_bytes), True))
         self.bus.token(k.tile_worker(tid))  # after the queryables: whoever sees it can ask
-        self._tasks.append(asyncio.create_task(self._publish_sums_loop(), name="updates"))
+        self._tasks.append(self.guard.supervise("updates", self._publish_sums_loop))
         log.info("map service up: %d sensors configured, raster %s, tile %s %s (%d sensors reach it)",
                  len(self.core.sensors), self.core.grid.shape, tid, self.tile.region.as_list(),
                  int(self.core.in_tile.sum()))
@@ -57,9 +58,13 @@ class TileWorkerService(MapCoreFeed):
             try:
                 discs = RobotDiscs.from_bytes(msg.payload)
             except MessageError as err:
+                self.guard.count_malformed("robot_discs")
                 log.warning("ignored malformed robot discs: %s", err)
                 return
-            self.core.set_robot_discs(np.asarray(discs.discs, dtype=np.float64).reshape(-1, 3))
+            d = np.asarray(discs.discs, dtype=np.float64).reshape(-1, 3)
+            # a forged disc must not explain (and so hide) every echo: radii as the CCD caps them
+            d[:, 2] = np.clip(d[:, 2], 0.0, self.cfg.ccd.max_robot_radius_m)
+            self.core.set_robot_discs(d)
         else:
             super()._handle(msg)
 

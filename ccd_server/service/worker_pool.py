@@ -22,11 +22,13 @@ log = logging.getLogger("ccd_server.workers")
 
 class WorkerPool:
     def __init__(self, cfg: ScenarioConfig, layout: TileLayout, connect: list[str], *,
-                 log_level: str = "INFO") -> None:
+                 log_level: str = "INFO", session_options: tuple[str, ...] | list[str] = ()) -> None:
         self.cfg = cfg
         self.layout = layout
         self.connect = list(connect)
         self.log_level = log_level
+        # --secure DIR / --zenoh-config FILE of the coordinator: a worker is the CCD's identity
+        self.session_options = list(session_options)
         self.failed: set[str] = set()  # out of restarts
         self._children = Supervisor(stop_grace_s=cfg.ccd.worker_stop_grace_s,
                                     restarts=cfg.ccd.worker_restarts, kind="tile worker")
@@ -37,7 +39,7 @@ class WorkerPool:
                "--log-level", self.log_level]
         for ep in self.connect:
             cmd += ["--connect", ep]
-        return cmd
+        return cmd + self.session_options
 
     def start(self) -> None:
         resolved = dump_config(self.cfg).encode()

@@ -25,11 +25,12 @@ import numpy as np
 from wsn_common.config import ScenarioConfig, load_config
 from wsn_common.errors import WsnError
 from wsn_common.geometry import Grid, scenario_sensors
-from wsn_common.io.cli import describe, exit_on_config_error, setup_logging
-from wsn_common.io.endpoints import free_endpoint
+from wsn_common.io.cli import describe, exit_on_config_error, identity_overlays, setup_logging
+from wsn_common.io.endpoints import free_endpoint, tls_endpoint
 from wsn_common.io.supervisor import Supervisor
 from wsn_common.io.zenoh_bus import Bus
 from wsn_common.protocol import CcdStatus, Keys, WorldEvent
+from wsn_common.security import OPERATOR_IDENTITY
 
 DEFAULT_OUT = Path("out") / "demo"  # ignored by git; docs/figures holds the published run
 
@@ -50,13 +51,49 @@ def _status(bus: Bus, cfg: ScenarioConfig) -> CcdStatus | None:
         return None
 
 
+def _start_viewer(procs: Supervisor, config: str, ep: str, port: int, log_path: Path, secure: list[str]) -> None:
+    """Start ``ccd-server view --http`` beside the run without waiting for it: a thread says
+    when its page is up or, when it exits instead, why (its log's last line). The demo goes on
+    either way; the port is the same for every mode, so an open page follows the next run."""
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        procs.start("viewer", [sys.executable, "-m", "ccd_server.cli", "view", "--config", config, "--connect", ep,
+                               "--http", f"127.0.0.1:{port}", "--no-foxglove", *secure], log_path=log_path)
+    except OSError as err:
+        _say(f"viewer: could not start ({err}); going on without it")
+        return
+
+    def watch() -> None:
+        deadline = time.time() + 60.0
+        while time.time() < deadline:
+            text = log_path.read_text(errors="replace") if log_path.exists() else ""
+            code = procs.returncode("viewer")
+            if code is not None:
+                last = text.strip().splitlines()[-1:] or ["(no output)"]
+                _say(f"viewer: exited with {code}: {last[0]}; the demo goes on without it")
+                return
+            if "\nweb view: http" in "\n" + text:  # the line `view` prints once it serves
+                _say(f"viewer: live at {url}")
+                return
+            time.sleep(0.5)
+
+    threading.Thread(target=watch, name="demo-viewer", daemon=True).start()
+
+
 def run_mode(config: str, mode: str, workdir: Path, timeout_s: float, tiles: str | None = None, *,
-             warmup_timeout_s: float = 120.0, stop_grace_s: float = 8.0) -> dict:
+             warmup_timeout_s: float = 120.0, stop_grace_s: float = 8.0,
+             secure_dir: Path | None = None, viewer_port: int | None = None) -> dict:
     """One mode's run; ``stop_grace_s`` must exceed the CCD's own ``ccd.worker_stop_grace_s``
-    so a tiled CCD can stop its workers before it is killed."""
+    so a tiled CCD can stop its workers before it is killed. ``secure_dir`` (``secure init``
+    output): every process runs secured over TLS, and the demo watches as the operator."""
     cfg = load_config(config)
     keys = Keys(cfg.network.prefix)
     ep = free_endpoint()
+    secure = ["--secure", str(secure_dir)] if secure_dir is not None else []
+    overlays = []
+    if secure_dir is not None:
+        ep = tls_endpoint(ep)
+        overlays = identity_overlays(cfg.network, secure_dir, OPERATOR_IDENTITY)
     epoch = time.time()
     procs = Supervisor(stop_grace_s=stop_grace_s, kind="demo process")
     events: list[WorldEvent] = []
@@ -66,11 +103,15 @@ def run_mode(config: str, mode: str, workdir: Path, timeout_s: float, tiles: str
         _say(f"{mode}: starting ccd-server on {ep}{f' with {tiles} tile workers' if tiles else ''} "
              f"and {cfg.nodes.count} sensor-node processes")
         procs.start("ccd", [sys.executable, "-m", "ccd_server.cli", "run", "--config", config, "--listen", ep,
-                            "--no-baselines", "--report-s", "5", *(["--tiles", tiles] if tiles else [])],
+                            "--no-baselines", "--report-s", "5", *(["--tiles", tiles] if tiles else []), *secure],
                     log_path=workdir / f"{mode}_ccd.log")
         procs.start("nodes", [sys.executable, "-m", "sensor_nodes.cli", "run", "--config", config,
-                              "--connect", ep, "--epoch", repr(epoch)], log_path=workdir / f"{mode}_nodes.log")
-        with Bus.open(cfg.network, connect=[ep]) as bus:
+                              "--connect", ep, "--epoch", repr(epoch), *secure],
+                   log_path=workdir / f"{mode}_nodes.log")
+        if viewer_port is not None:
+            _start_viewer(procs, config, ep, viewer_port, workdir / f"{mode}_viewer.log", secure)
+        with Bus.open(cfg.network, listen=[] if secure else None, connect=[ep], overlays=overlays,
+                      secure=bool(secure)) as bus:
             bus.subscribe(keys.world_events_all, lambda k, p: (lock.acquire(), events.append(WorldEvent.model_validate_json(p)), lock.release()))
             deadline = time.time() + warmup_timeout_s
             st = None
@@ -84,7 +125,7 @@ def run_mode(config: str, mode: str, workdir: Path, timeout_s: float, tiles: str
             _say(f"{mode}: map warm ({st.sensors_alive} sensors, {st.readings_applied} readings); starting the robot")
             trace = workdir / f"{mode}_trace.json"
             robot_args = [sys.executable, "-m", "robot_client.cli", "run", "--config", config, "--robot-id", "r1", "--connect", ep,
-                          "--trace", str(trace), "--duration", str(timeout_s), "--epoch", repr(epoch)]
+                          "--trace", str(trace), "--duration", str(timeout_s), "--epoch", repr(epoch), *secure]
             if mode == "local_only":
                 robot_args.append("--local-only")
             procs.start("robot", robot_args, log_path=workdir / f"{mode}_robot.log")
@@ -160,8 +201,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--logs", default=None, help="keep the processes' logs in this folder")
     ap.add_argument("--tiles", default=None, metavar="COLSxROWS",
                     help="run the CCD sharded over tile workers (ccd-server run --tiles)")
+    ap.add_argument("--secure", action="store_true",
+                    help="run every process secured over TLS (identities from secure init in a temporary folder)")
+    ap.add_argument("--viewer-port", type=int, default=None,
+                    help="port of the live web view on 127.0.0.1 (default: a free one)")
+    ap.add_argument("--no-viewer", action="store_true", help="do not start the live web view")
     args = ap.parse_args(argv)
     setup_logging("WARNING")
+    from wsn_common.io.endpoints import free_port
+
+    viewer_port = None if args.no_viewer else (args.viewer_port or free_port())
+    if viewer_port is not None:
+        _say(f"live view: http://127.0.0.1:{viewer_port}/ (open it in a browser while the demo runs)")
     with exit_on_config_error():
         cfg = load_config(args.config)
     grid = Grid.from_config(cfg.area)
@@ -174,10 +225,21 @@ def main(argv: list[str] | None = None) -> int:
         if args.logs:
             tmp = args.logs
             Path(tmp).mkdir(parents=True, exist_ok=True)
+        secure_dir = None
+        if args.secure:
+            from ccd_server.tools.secure_init import secure_init
+
+            # its own temporary folder (``--logs`` may be reused); removed when the demo exits
+            secure_tmp = tempfile.TemporaryDirectory(prefix="wsn-secure-")
+            secure_dir = Path(secure_tmp.name) / "identities"
+            with exit_on_config_error():
+                secure_init(cfg, secure_dir, nodes=cfg.nodes.count, robots=["r1"])
+            _say(f"secured: identities in {secure_dir}; every link is mutual TLS with the CCD's access control")
         for mode in args.modes.split(","):
             try:
                 r = run_mode(args.config, mode, Path(tmp), args.timeout, args.tiles,
-                             warmup_timeout_s=args.warmup_timeout_s)
+                             warmup_timeout_s=args.warmup_timeout_s, secure_dir=secure_dir,
+                             viewer_port=viewer_port)
             except DemoFailed as err:
                 print(f"error: {err}", file=sys.stderr)
                 for f in sorted(Path(tmp).glob(f"{mode}_*.log")):

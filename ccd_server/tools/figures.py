@@ -29,6 +29,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
@@ -198,6 +199,19 @@ def reachable_from(s: np.ndarray, resolution_m: float, safe_threshold: float, ra
         reach = grown
 
 
+def _verdict(reach: np.ndarray, frame: _Frame) -> str:
+    """What the region reachable from cell 1 means: out past cell 1's neighbours (the paper's
+    way out), only into those neighbours, or nowhere."""
+    near = [frame.cell_label(r, c) for r in range(min(2, frame.n_cell_rows))
+            for c in range(min(2, frame.n_cell_cols))]  # cell 1 and its neighbours
+    reached = set(np.unique(frame.cell_id[reach]).tolist())
+    if reached - set(near):
+        return "gets out of cell 1"
+    if reached - {near[0]}:
+        return f"enters {', '.join(str(c) for c in sorted(reached - {near[0]}))}, no way out"
+    return "cannot leave cell 1"
+
+
 def _draw_reach(ax, reach: np.ndarray, frame: _Frame) -> None:
     rgba = np.zeros(reach.shape + (4,))
     rgba[..., :3] = REACH_COLOR
@@ -323,9 +337,8 @@ def plot_static_map(arrays: Mapping[str, np.ndarray], path: Path, title: str, *,
             _draw_safe_contour(ax, arrays, lw=1.1)
         ax.add_patch(Circle((cx, cy), radius, fill=False, ec="tab:green", lw=1.2, zorder=7))
         ax.plot([cx], [cy], marker="+", color="darkgreen", ms=7, zorder=7)
-        escaped = bool(reach.any() and np.any(reach & (frame.cell_id != frame.cell_label(0, 0))))
-        verdict = "the robot can leave cell 1" if escaped else "the robot cannot leave cell 1"
-        _finish_axes(ax, frame, f"{what}, top-left {box[1]} x {box[3]} cells: {verdict}", box=box)
+        _finish_axes(ax, frame, f"{what}, top-left {box[1]} x {box[3]} cells: the robot {_verdict(reach, frame)}",
+                     box=box)
     axes[1, 0].legend(handles=_legend_handles(arrays, robot=True), loc="lower right", fontsize=7,
                       framealpha=0.85)
     _save(fig, path)
@@ -418,3 +431,112 @@ def plot_trajectories(arrays: Mapping[str, np.ndarray], runs: Sequence[Mapping],
 
 
 __all__ = ["plot_static_map", "plot_trajectories", "reachable_from"]
+
+
+def plot_calibration(doc: Mapping, path: Path) -> None:
+    """The calibration's trade-off (``ccd-server calibrate``), as a PNG.
+
+    Left: per sensor setting (one line through its thresholds), the share of layouts with a
+    false-safe placement (symlog axis) against the share of layouts the robot escapes cell 1 from
+    (of those a perfect map lets it escape from): an honest setting sits on the left edge, a
+    useful one high up. Right: the same escape share against the threshold; filled markers where
+    no layout had a false-safe placement, hollow where some had. The chosen setting is starred.
+    """
+    table = doc["table"]
+    chosen = doc.get("chosen")
+    robot = float(doc["robot_radius_m"])
+    n = max(int(doc["layouts"]), 1)
+    fig = _new_figure(12.0, 5.4)
+    left, right = fig.subplots(1, 2)
+    fig.suptitle(f"safe-threshold calibration: {doc['layouts']} random layouts, cells "
+                 f"{', '.join(str(c) for c in doc['covered_cells'])} covered "
+                 f"{100 * doc['area_coverage']['min']:.0f}-{100 * doc['area_coverage']['max']:.0f} %; "
+                 f"robot r = {robot:g} m", fontsize=11)
+    cmap = matplotlib.colormaps["tab20"]
+    for k, (key, rows) in enumerate(table.items()):
+        color = cmap(k % 20)
+        style = "-" if "dombi" in key else "--"
+        t = np.array([r["threshold"] for r in rows])
+        fs = 100 * np.array([r["layouts_with_false_safe"] for r in rows]) / n
+        esc = 100 * np.array([r["escape_share_robot"] for r in rows])
+        left.plot(fs, esc, style, color=color, lw=1.0, marker="o", ms=3, label=key)
+        right.plot(t, esc, style, color=color, lw=1.0)
+        clean = fs == 0
+        right.scatter(t[clean], esc[clean], color=color, s=14, zorder=3)
+        right.scatter(t[~clean], esc[~clean], facecolors="none", edgecolors=color, s=14, zorder=3)
+    if chosen is not None:
+        star = dict(marker="*", ms=14, color="gold", mec="k", zorder=5, ls="none")
+        left.plot([100 * chosen["layouts_with_false_safe"] / n], [100 * chosen["escape_share_robot"]],
+                  label=f"chosen: {chosen['setting']}, T = {chosen['threshold']:g}", **star)
+        right.plot([chosen["threshold"]], [100 * chosen["escape_share_robot"]], **star)
+    lin = 100.0 / n  # one layout, in %: the symlog axis is linear below it
+    left.set_xscale("symlog", linthresh=lin)
+    left.axvspan(-lin / 2, lin / 2, color=REACH_COLOR, alpha=0.25, lw=0, label="no false-safe placement")
+    left.set_xlim(-lin / 2, 100)
+    left.set_xlabel("layouts with a false-safe robot placement (%, symlog)")
+    left.set_ylabel("layouts the robot escapes cell 1 from (%)")
+    left.set_title("false-safe vs passage: one line per setting, through its thresholds", fontsize=9)
+    left.legend(fontsize=6, loc="upper left", framealpha=0.85, ncol=2)
+    right.set_xlabel("safe threshold T")
+    right.set_ylabel("layouts the robot escapes cell 1 from (%)")
+    right.set_title("filled: no false-safe placement in any layout; hollow: some", fontsize=9)
+    for ax in (left, right):
+        ax.set_ylim(-3, 103)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3, lw=0.5)
+    _save(fig, path)
+
+
+LETHAL_COLOR = (0.85, 0.2, 0.2)  # c-space: centres where the robot's footprint meets S < T
+LETHAL_ALPHA = 0.3
+
+
+def plot_cspace(arrays: Mapping[str, np.ndarray], path: Path, title: str, *, radius_m: float,
+                thresholds: Sequence[float], notes: Mapping[float, str] | None = None) -> None:
+    """Fig. 9 with a real robot: its configuration space on the fuzzy map, one panel per threshold.
+
+    Each panel shows the top-left ``ZOOM_CELLS`` x ``ZOOM_CELLS`` cells: S in grey, the obstacles
+    in red outline, the dashed ``S = T`` contour, the centres the robot (planned as a disc of
+    ``radius_m``) cannot take tinted red (its footprint meets a point with S < T, or the wall),
+    and those it can reach from the centre of cell 1 tinted green. ``notes`` adds a line under a
+    threshold's panel title (e.g. what the calibration measured there).
+    """
+    frame = _Frame(arrays)
+    n = len(thresholds)
+    if n == 0:
+        raise ValueError("plot_cspace needs at least one threshold")
+    fig = _new_figure(4.6 * n, 5.2)
+    axes = np.atleast_1d(fig.subplots(1, n))
+    fig.suptitle(title, fontsize=11)
+    box = (0, min(ZOOM_CELLS, frame.n_cell_rows), 0, min(ZOOM_CELLS, frame.n_cell_cols))
+    s = np.asarray(arrays["S"], dtype=float)
+    start = (frame.k // 2, frame.k // 2)
+    cx, cy = frame.cell_center(0, 0)
+    for ax, t in zip(axes, thresholds):
+        field = CostField(s.shape, frame.res, PlannerConfig(safe_threshold=float(t)), radius_m)
+        field.update(s, 1.0 - np.nan_to_num(s, nan=0.0), None)
+        lethal = np.asarray(field.lethal)
+        rgba = np.zeros(lethal.shape + (4,))
+        rgba[..., :3] = LETHAL_COLOR
+        rgba[..., 3] = np.where(lethal, LETHAL_ALPHA, 0.0)
+        _draw_s(ax, arrays, frame)
+        ax.imshow(rgba, extent=frame.extent, origin="upper", interpolation="nearest", zorder=2)
+        reach = reachable_from(s, frame.res, float(t), radius_m, start)
+        _draw_reach(ax, reach, frame)
+        _draw_cells(ax, frame, labels="all", fontsize=7.0, box=box)
+        _draw_truth(ax, arrays, frame, lw=1.4)
+        _draw_safe_contour(ax, {**arrays, "safe_threshold": np.asarray(float(t))}, lw=1.0)
+        ax.add_patch(Circle((cx, cy), radius_m, fill=False, ec="tab:green", lw=1.2, zorder=7))
+        head = f"T = {t:g}: the robot {_verdict(reach, frame)}"
+        note = (notes or {}).get(float(t))
+        _finish_axes(ax, frame, head if note is None else f"{head}\n{note}", box=box)
+        ax.title.set_fontsize(8)
+    handles = [Line2D([], [], color=TRUTH_COLOR, lw=1.2, label="obstacle (ground truth)"),
+               Line2D([], [], color=CONTOUR_COLOR, lw=0.9, ls="--", label="S = T"),
+               Line2D([], [], color="tab:green", lw=1.0, label=f"robot footprint (r = {radius_m:g} m)"),
+               Line2D([], [], ls="none", marker="s", ms=8, color=LETHAL_COLOR, alpha=LETHAL_ALPHA + 0.2,
+                      label="c-space obstacle (centre not allowed)"),
+               Line2D([], [], ls="none", marker="s", ms=8, color=REACH_COLOR, alpha=REACH_ALPHA + 0.2,
+                      label="reachable from cell 1")]
+    axes[0].legend(handles=handles, loc="lower right", fontsize=6, framealpha=0.85)
+    _save(fig, path)

@@ -73,12 +73,27 @@ def free_endpoint(host: str = "127.0.0.1") -> str:
     return f"tcp/{shown}:{free_port(host)}"
 
 
+def tls_endpoint(endpoint: str, *, what: str = "endpoint") -> str:
+    """The endpoint a secured process uses: ``tcp/HOST:PORT`` becomes ``tls/HOST:PORT`` (same
+    host and port, so the plain commands work with ``--secure`` added); ``tls/...`` stays;
+    anything else raises ``TransportError`` (a secured deployment links over TLS only)."""
+    m = _ENDPOINT.match(endpoint.strip())
+    proto = m.group("proto").lower() if m else ""
+    if proto == "tls":
+        return endpoint.strip()
+    if proto == "tcp" and m is not None:
+        return f"tls/{m.group('addr')}{m.group('rest') or ''}"
+    raise TransportError(f"{what} {endpoint!r}: --secure links only over TLS; use tls/HOST:PORT "
+                         f"(or tcp/HOST:PORT, which becomes tls/HOST:PORT)")
+
+
 def concrete_endpoint(endpoint: str) -> str:
     """``tcp/HOST:0`` with a free port filled in (others must connect to it); others as given."""
-    m = re.match(r"^(tcp|udp)/(.+):0$", endpoint)
+    m = re.match(r"^(tcp|udp|tls)/(.+):0$", endpoint)
     if not m:
         return endpoint
     return f"{m.group(1)}/{m.group(2)}:{free_port(m.group(2).strip('[]'))}"
 
 
-__all__ = ["check_endpoint", "check_endpoints", "concrete_endpoint", "free_endpoint", "free_port"]
+__all__ = ["check_endpoint", "check_endpoints", "concrete_endpoint", "free_endpoint", "free_port",
+           "tls_endpoint"]
