@@ -141,6 +141,10 @@ def one_run(batch_size: int | None, duration_s: float, workdir: Path, tag: str,
                 time.sleep(POLL_S)
             if drained_at is None:
                 raise RuntimeError(f"the run did not finish within {deadline - t_start:.0f} s (last status {st})")
+            # nodes the CCD declared gone while they were healthy (before the stop, which makes it
+            # log every node as gone): a dropped link also loses the samples queued on it, and
+            # the gap is not counted as lost (the node's sequence numbers are forgotten with it)
+            nodes_gone = ccd_log.read_text(errors="replace").count(" is gone")
             procs.stop()  # the lingering nodes, then the CCD
             time.sleep(0.5)  # let the raw subscriber's last callbacks finish
             accounted = (st["readings_applied"] + st["readings_filtered"] + st["readings_rejected"]
@@ -155,6 +159,7 @@ def one_run(batch_size: int | None, duration_s: float, workdir: Path, tag: str,
                 "publish_s": (raw.last - raw.first) if raw.first else None,
                 "drain_s": drained_at - (raw.last or drained_at),
                 "status": st, "accounted": accounted, "accounted_ok": accounted == n_sent,
+                "nodes_gone": nodes_gone,
             }
         finally:
             raw.close()
@@ -204,7 +209,8 @@ def run(quick: bool, profile: bool = False) -> dict:
                 st = r["status"]
                 say(NAME, f"{tag}: CCD {r['ccd_rate']:,.0f} readings/s, raw {r['raw_rate']:,.0f}; sent "
                           f"{r['sent']:,}, applied {st['readings_applied']:,} dropped {st['readings_dropped']:,} "
-                          f"rejected {st['readings_rejected']:,}; accounting {'ok' if r['accounted_ok'] else 'BROKEN'}")
+                          f"rejected {st['readings_rejected']:,} lost {st['readings_lost']:,}; nodes gone {r['nodes_gone']}; "
+                          f"accounting {'ok' if r['accounted_ok'] else 'BROKEN (unaccounted ' + format(r['sent'] - r['accounted'], ',') + ')'}")
                 results[label].append(r)
     rows, targets = [], []
     for label, _ in modes:
@@ -215,7 +221,7 @@ def run(quick: bool, profile: bool = False) -> dict:
         rows.append([label, len(rs), median(ccd), spread(ccd), median(raw), spread(raw), median(ratio),
                      median([r["sent"] for r in rs]), sum(r["status"]["readings_dropped"] for r in rs),
                      sum(r["status"]["readings_rejected"] for r in rs), sum(r["status"]["readings_lost"] for r in rs),
-                     f"{sum(r['accounted_ok'] for r in rs)}/{len(rs)}"])
+                     sum(r["nodes_gone"] for r in rs), f"{sum(r['accounted_ok'] for r in rs)}/{len(rs)}"])
     rb, r1 = results[modes[0][0]], results[modes[1][0]]
     targets.append(target("CCD readings/s applied, normal batching", median([r["ccd_rate"] for r in rb]),
                           ">=", 100_000, "readings/s"))
@@ -241,7 +247,7 @@ def run(quick: bool, profile: bool = False) -> dict:
                  f"{label.split(' (')[0]} {median([r['drain_s'] for r in results[label]]):.2f}" for label, _ in modes)]
     tables = [table("Sustained ingest into the live CCD vs a raw zenoh-python subscriber (same run)",
                     ["mode", "runs", "CCD readings/s (median)", "CCD min..max", "raw readings/s (median)",
-                     "raw min..max", "CCD / raw", "sent per run", "dropped", "rejected", "lost", "accounting ok"],
+                     "raw min..max", "CCD / raw", "sent per run", "dropped", "rejected", "lost", "nodes gone", "accounting ok"],
                     rows, notes)]
     missed = [label for (label, bs), goal in zip(modes, targets[:2]) if not goal["met"]]
     if profile or (missed and not quick):

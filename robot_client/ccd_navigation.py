@@ -3,9 +3,18 @@
 Plans arrive on a transport thread (``{prefix}/robots/{id}/path``) and are only queued there,
 undecoded, with the CCD liveliness tokens (``{prefix}/ccd/alive/{epoch}``); the drive loop's
 thread decodes them, so a malformed message is logged and dropped without touching the loop.
-The goal is re-sent every ``robot.goal_resend_s`` until a plan of a live CCD arrives, so the
-start order of CCD and robot does not matter, and again whenever the followed CCD's token goes
-(a restarted CCD is a new epoch that knows no goal yet).
+Re-establishing itself (docs/PROTOCOL.md §7, "Recovery"): the robot tells the CCD its goal
+again, at most every ``robot.goal_resend_s``, whenever the CCD may not know it:
+
+- while it follows no live CCD (before the first plan, and after the followed token went: a
+  restarted CCD is a new epoch that knows no goal), and at once when a CCD token appears then;
+- while its current plan is stale (nothing of it heard for ``robot.stale_plan_s``, also a
+  ``no_path`` or an arrived plan): the CCD it follows was paused, overloaded, or forgot the
+  robot (``ccd.robot_timeout_s``), so a stopped robot never waits on a CCD that knows nothing
+  of it.
+
+So the start order of CCD and robot does not matter, and a new CCD learns every robot's goal
+from the robots themselves (their poses never stopped) within one resend period of its token.
 
 Which CCD (``CcdFollowing``, pure): a plan is taken only when its ``ccd_epoch`` names a live
 token. The robot follows the epoch of the first such plan and ignores every other epoch while
@@ -92,6 +101,7 @@ class CcdNavigation:
         self._goal_pub: Publisher | None = None
         self._last_goal_s = -1e18  # time.time() of the last goal sent
         self.goals_sent = 0
+        self.goal_resends: dict[str, int] = {}  # goals sent by goal_wanted() reason
 
     def start(self) -> None:
         k = self.keys
@@ -112,6 +122,9 @@ class CcdNavigation:
                     if self.following.token(epoch, item.alive):
                         log.warning("%s: the CCD %s is gone: waiting for a live CCD", self.robot_id, epoch)
                         self._last_goal_s = -1e18  # tell the next CCD the goal at once
+                    elif item.alive and self.following.followed is None:
+                        log.info("%s: CCD %s is up: sending the goal", self.robot_id, epoch)
+                        self._last_goal_s = -1e18  # a new CCD knows no goal: tell it at once
                     continue
                 msg = PathMsg.from_bytes(item.payload)
             except MessageError as err:
@@ -125,13 +138,27 @@ class CcdNavigation:
                 log.info("%s: following CCD %s", self.robot_id, self.following.followed)
             updates.append(NewPlan(msg.plan_id, msg.waypoints, msg.reason, msg.ccd_epoch))
 
+    def goal_wanted(self, now: float, follower: PlanFollower) -> str | None:
+        """Why the CCD may not know the goal now (``"no_ccd"``, ``"stale"``), or None."""
+        if self.following.followed is None:
+            return "no_ccd"
+        if follower.is_stale(now):
+            return "stale"
+        return None
+
     def after_plans(self, now: float, follower: PlanFollower) -> None:
-        if self.following.followed is None and now - self._last_goal_s >= self.cfg.robot.goal_resend_s:
-            if self._goal_pub is None:
-                raise RuntimeError(f"{self.robot_id}: step before start()")
-            self._goal_pub.put(self.goal.to_bytes())
-            self._last_goal_s = now
-            self.goals_sent += 1
+        why = self.goal_wanted(now, follower)
+        if why is None or now - self._last_goal_s < self.cfg.robot.goal_resend_s:
+            return
+        if self._goal_pub is None:
+            raise RuntimeError(f"{self.robot_id}: step before start()")
+        self._goal_pub.put(self.goal.to_bytes())
+        self._last_goal_s = now
+        self.goals_sent += 1
+        self.goal_resends[why] = self.goal_resends.get(why, 0) + 1
+        if why == "stale":
+            log.info("%s: plans of CCD %s are stale: sending the goal again", self.robot_id,
+                     self.following.followed)
 
 
 __all__ = ["CcdFollowing", "CcdNavigation", "CcdToken", "PathReceived"]

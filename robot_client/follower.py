@@ -288,6 +288,11 @@ class PlanFollower:
         """As of the last :meth:`on_plan` or :meth:`command` call."""
         return self._status
 
+    def is_stale(self, now: float) -> bool:
+        """Whether a plan was taken and nothing of it has been heard for ``stale_plan_s``
+        (also a ``no_path`` plan or one already arrived at: the CCD keeps every plan alive)."""
+        return self._plan_id is not None and float(now) - self._last_msg_s > self._cfg.stale_plan_s
+
     @property
     def plan_id(self) -> int | None:
         """Id of the current plan, None before the first one."""

@@ -8,7 +8,8 @@
     sensor-nodes world list
 
 ``run`` without ``--node-index`` starts K child processes (separate interpreters, never a fork
-after Zenoh is up) that split the scenario's sensors in contiguous shares, and supervises them;
+after Zenoh is up) that split the scenario's sensors in contiguous shares, and supervises them
+(a dead child is restarted, at most ``nodes.restarts`` times in ``nodes.restart_window_s``);
 with ``--node-index I`` it runs only the I-th share in this process. With ``--secure DIR`` node
 process I uses the identity ``node{I}`` of DIR and ``world`` the operator's (``operator``, or
 ``operator0`` when there are several; ``--identity`` picks another).
@@ -72,14 +73,19 @@ def _run_one(cfg: ScenarioConfig, args) -> int:
 
 def _spawn_children(cfg: ScenarioConfig, args) -> int:
     """Run the K shares as child processes until all exit or we are stopped; the exit status
-    is the worst child's."""
+    is the worst child's. A child that dies (not one that finished: status 0) is restarted
+    with the same share, at most ``nodes.restarts`` times within ``nodes.restart_window_s``;
+    its restart announces the same node id and sensors, with sequence numbers from 0 again,
+    which the CCD takes as a stream reset (docs/PROTOCOL.md §4, §5)."""
     network_overrides(cfg, args)  # a malformed endpoint fails here, not once in every child
     # ... and so do a missing identity (--secure: child i is node{i}) and a bad --zenoh-config
     specs = [session_spec(cfg, args, node_identity(i)) for i in range(args.nodes)]
     options = specs[0].child_options
     epoch = args.epoch if args.epoch is not None else time.time()
     resolved = dump_config(cfg).encode()
-    children = Supervisor(stop_grace_s=cfg.ccd.worker_stop_grace_s, kind="node process")
+    children = Supervisor(stop_grace_s=cfg.ccd.worker_stop_grace_s, kind="node process",
+                          restarts=cfg.nodes.restarts, restart_window_s=cfg.nodes.restart_window_s,
+                          restart_clean_exits=False)
     for i in range(args.nodes):
         cmd = [sys.executable, "-m", "sensor_nodes.cli", "run", "--config-json", "-",
                "--nodes", str(args.nodes), "--node-index", str(i), "--epoch", repr(epoch),
@@ -98,8 +104,15 @@ def _spawn_children(cfg: ScenarioConfig, args) -> int:
     rc = 0
     while not stop.is_set():
         for ev in children.check():
-            if ev.returncode != 0:
-                log.warning("node process %d (%s) exited with status %d", ev.pid, ev.name, ev.returncode)
+            if ev.restarted:
+                log.warning("node process %d (%s) exited with status %d: restarted as pid %d "
+                            "(%d restarts, at most %d in %.0f s)", ev.pid, ev.name, ev.returncode,
+                            children.pid(ev.name), ev.restarts, ev.restart_budget,
+                            cfg.nodes.restart_window_s)
+            elif ev.returncode != 0:
+                log.warning("node process %d (%s) exited with status %d: not restarted (%d restarts "
+                            "in %.0f s is the budget)", ev.pid, ev.name, ev.returncode,
+                            ev.restart_budget, cfg.nodes.restart_window_s)
         if children.all_exited():
             rc = max(abs(children.returncode(name) or 0) for name in children.pids())
             break

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ccd_server.mapping.backlog import ReadingBacklog
+from ccd_server.mapping.backlog import ReadingBacklog, StepSizer
 from ccd_server.mapping.map_core import MapCore
 from wsn_common.protocol import encode_readings
 
@@ -124,3 +124,50 @@ def test_garbage_alone_moves_no_reading_counter(core):
     assert_accounting(b)
 
 
+
+
+def test_batches_older_than_the_age_bound_are_shed_oldest_first_and_counted(core):
+    b = ReadingBacklog(core, max_pending_readings=1_000_000, max_readings_per_step=1_000_000, max_age_s=1.0)
+    b.push([("n0", one_round(core, range(32), k, 1.0 + 0.01 * k, np.nan)) for k in range(3)], now=10.0)
+    b.push([("n0", one_round(core, range(32), 3 + k, 1.1 + 0.01 * k, np.nan)) for k in range(2)], now=10.8)
+    assert b.shed_older_than(10.9) == 0 and b.oldest_arrival == 10.0
+    assert b.shed_older_than(11.5) == 3  # the first burst is 1.5 s old, the second 0.7 s
+    assert b.counters.batches_aged == b.counters.batches_shed == 3 and b.oldest_arrival == 10.8
+    assert core.counters.dropped == 3 * 32
+    assert_accounting(b)
+    assert b.shed_older_than(100.0) == 1  # the newest batch is always kept
+    b.step()
+    k = core.counters
+    assert k.applied == 32 and k.dropped == 4 * 32 and k.lost == 0 and k.rejected == 0
+    assert_accounting(b)
+
+
+def test_a_step_can_be_smaller_than_the_configured_bound(core):
+    b = backlog(core, per_step=1000)
+    b.push([("n0", one_round(core, range(32), k, 1.0 + k, 0.2)) for k in range(4)])
+    b.step(40)  # two whole batches
+    assert core.counters.received == 64 and b.pending_batches == 2
+    b.step(10_000)  # capped by max_readings_per_step, here more than what is left
+    assert core.counters.received == 128 and b.pending_batches == 0
+    assert_accounting(b)
+
+
+def test_step_sizer_aims_at_the_target_time_and_grows_gradually():
+    s = StepSizer(0.02, 50_000, initial=1000)
+    assert s.size == 1000
+    s.observe(1000, 0.002)      # 2 us a reading: 10,000 would take 20 ms, but growth is capped at 2x
+    assert s.size == 2000
+    for _ in range(20):
+        s.observe(s.size, s.size * 2e-6)
+    assert s.size == 10_000
+    s.observe(10_000, 0.2)      # the machine got loaded: 20 us a reading
+    assert s.size < 10_000
+    for _ in range(20):
+        s.observe(s.size, s.size * 20e-6)
+    assert 900 <= s.size <= 1100
+    s.observe(0, 1.0)           # an empty step teaches nothing
+    assert 900 <= s.size <= 1100
+    fast = StepSizer(0.02, 500, initial=400)
+    for _ in range(5):
+        fast.observe(fast.size, 0.0)
+    assert fast.size == 500     # never beyond max_readings

@@ -72,15 +72,16 @@ def test_cspace_panels_are_the_scenarios_threshold_0_5_and_the_lowest_clean_one(
     from wsn_common.config import load_config
 
     cfg = load_config(CONFIGS / "paper_static.toml")
-    key = "dr=0.05 mod=on dombi"
 
     def row(t, fs):
         return {"threshold": t, "false_safe_placements": fs, "false_safe_points": 0, "escape_share_robot": 0.5}
 
+    key = f"dr={cfg.sensor_model.delta_r_m:g} mod=on dombi"
     doc = {"layouts": 7, "robot_radius_m": 0.04,
            "table": {key: [row(0.02, 3), row(0.05, 0), row(0.15, 0), row(0.5, 0)]}}
     thresholds, notes = cspace_panels(cfg, doc)
-    assert thresholds == [0.05, cfg.planner.safe_threshold, 0.5]
-    assert set(notes) == set(thresholds) and "7 layouts: 0 false-safe" in notes[0.05]
+    assert thresholds == [0.02, 0.05, cfg.planner.safe_threshold, 0.5]
+    assert set(notes) - {cfg.planner.safe_threshold} == {0.02, 0.05, 0.5}
+    assert "7 layouts: 0 false-safe" in notes[0.05] and "7 layouts: 3 false-safe" in notes[0.02]
     assert cspace_panels(cfg, {"layouts": 1, "robot_radius_m": 0.04, "table": {}}) == (
         [cfg.planner.safe_threshold, 0.5], {})

@@ -2,15 +2,15 @@
 
 What is asserted is what the model really gives (docs/MODEL.md; the scenario files explain). The
 scenarios use the setting ``ccd-server calibrate`` chose (docs/figures/calibration/): angular
-modulation on, safe_threshold 0.15, and a 0.04 m robot planned as a disc of 0.0525 m.
+modulation on, safe_threshold 0.2, and a 0.04 m robot planned as a disc of 0.0525 m.
 
 - both configs: the binary occupancy grid (Fig. 8) marks cells 2, 21 and 22 occupied and cell 1
   free, so cell 1 has no free neighbour; no obstacle point is ever classed safe, and no
   footprint-safe placement of the scenario's robot overlaps an obstacle;
-- realistic delta_r (0.05 m): the fuzzy map (Fig. 9) keeps about half of the free part of every
-  partly covered cell safe; the 0.04 m robot enters all three (the binary grid lets it into
-  none) but cannot leave cell 1 through them: the passage takes a robot planned at 0.04 m
-  (a 0.0275 m robot), not at 0.0525 m;
+- realistic delta_r (the calibrated 0.04 m): the fuzzy map (Fig. 9) keeps about half of the
+  free part of every partly covered cell safe; the 0.04 m robot enters all three (the binary
+  grid lets it into none) but cannot leave cell 1 through them: the passage takes a robot
+  planned at 0.025 m (a 0.0125 m robot), not at 0.0525 m;
 - the paper's literal delta_r (0.15 m): little safe area in cells 2, 21, 22; only a single
   raster point gets out, and the 0.04 m robot cannot even enter a partly covered cell.
 """
@@ -105,8 +105,8 @@ def test_scenarios_are_the_papers_setup_and_differ_only_in_delta_r(realistic, li
     assert (m.k_e, m.k_o, m.max_range_m, m.d_v_m, m.aperture_deg, m.noise_std_m) == (
         0.15, 0.25, 0.3, 1.2, 90.0, 0.01)
     assert cfg.aggregation.union == "dombi"
-    assert (m.delta_r_m, lit.sensor_model.delta_r_m) == (0.05, 0.15)
-    assert m.angular_modulation and cfg.planner.safe_threshold == 0.15
+    assert (m.delta_r_m, lit.sensor_model.delta_r_m) == (0.04, 0.15)
+    assert m.angular_modulation and cfg.planner.safe_threshold == 0.2
     assert cfg.robot.radius_m == pytest.approx(ROBOT_RADIUS_M + FOOTPRINT_PAD_M)
     a_dump, b_dump = cfg.model_dump(), lit.model_dump()
     for d in (a_dump, b_dump):
@@ -202,9 +202,9 @@ def test_the_robot_enters_every_partly_covered_cell_but_cannot_leave_cell_1(real
     assert all(isinstance(p, NoPath) for p in plans.values()), plans
 
 
-def test_a_robot_planned_at_0_04_m_has_a_passage_out_of_cell_1(realistic):
+def test_a_robot_planned_at_0_025_m_has_a_passage_out_of_cell_1(realistic):
     cfg, grid, arrays = realistic
-    radius = ROBOT_RADIUS_M  # a 0.0275 m robot with the footprint pad
+    radius = grid.resolution_m  # a 0.0125 m robot with the footprint pad
     plans = _plans(cfg, grid, arrays, radius)
     assert all(isinstance(p, Plan) for p in plans.values()), plans
     for c in (3, 43):

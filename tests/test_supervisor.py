@@ -127,3 +127,30 @@ def test_malformed_endpoints_are_named(ep, listen, words):
                                 "tcp/127.0.0.1:7447#iface=lo", "unixsock-stream//tmp/zenoh.sock"])
 def test_wellformed_endpoints_pass(ep):
     assert check_endpoint(ep, listen=True) == ep
+
+
+def test_a_restart_window_bounds_the_rate_not_the_total():
+    """At most 2 restarts in any 1.5 s: a crash loop stops; after a quiet window it may restart again."""
+    sup = Supervisor(stop_grace_s=2.0, restarts=2, restart_window_s=1.5)
+    sup.start("crasher", py("import sys; sys.exit(5)"))
+    seen = exits(sup, 3)
+    assert [e.restarted for e in seen] == [True, True, False]
+    assert sup.check() == [] and sup.all_exited()  # reported once, stays down
+    sup.stop()
+    slow = Supervisor(stop_grace_s=2.0, restarts=1, restart_window_s=0.5)
+    slow.start("sleeper", py("import time, sys; time.sleep(0.8); sys.exit(5)"))
+    seen = exits(slow, 3)  # each run outlives the window: the budget is back every time
+    assert all(e.restarted for e in seen) and seen[-1].restarts == 3
+    slow.stop()
+
+
+def test_clean_exits_can_be_left_down():
+    sup = Supervisor(stop_grace_s=2.0, restarts=3, restart_clean_exits=False)
+    sup.start("done", py("import sys; sys.exit(0)"))
+    sup.start("died", py("import os, signal; os.kill(os.getpid(), signal.SIGKILL)"))
+    seen = exits(sup, 2)
+    by_name = {e.name: e for e in seen if e.name == "done"}
+    assert by_name["done"].restarted is False and by_name["done"].returncode == 0
+    died = [e for e in seen if e.name == "died"]
+    assert died and died[0].restarted and died[0].returncode == -signal.SIGKILL
+    sup.stop()

@@ -280,6 +280,12 @@ class NetworkConfig(_Model):
     secure_connect_timeout_s: float = Field(
         10.0, gt=0, description="--secure: a Zenoh client waits this long for the CCD (router) at "
                                 "start, then exits with one error line")
+    keep_alive: int = Field(
+        4, ge=1, le=64, description="keep-alives sent per lease (transport/link/tx/keep_alive)")
+    block_wait_before_close_s: float = Field(
+        60.0, gt=0, description="a BLOCK publication waits this long for a slow receiver before Zenoh "
+                                "closes the link (its default, 5 s, drops a loaded CCD's nodes and "
+                                "the samples queued toward it)")
 
 
 class NodesConfig(_Model):
@@ -287,6 +293,11 @@ class NodesConfig(_Model):
 
     rate_hz: float = Field(20.0, gt=0, le=1000)
     count: int = Field(1, ge=1)
+    restarts: int = Field(
+        5, ge=0, description="sensor-nodes run --nodes K restarts a dead node process at most this "
+                             "often within restart_window_s (0: never)")
+    restart_window_s: float = Field(
+        60.0, gt=0, description="the window of the node processes' restart budget")
 
 
 class CcdConfig(_Model):
@@ -336,6 +347,19 @@ class CcdConfig(_Model):
     update_compress: bool = Field(True, description="ccd/map/updates levels are zlib-compressed")
     occupancy_unknown_i: float = Field(
         0.5, ge=0, le=1, description="OccupancyGrid export: -1 (unknown) where I is at least this")
+    status_refresh_s: float = Field(
+        0.02, gt=0, description="ccd/status is answered from a snapshot the loop refreshes this often "
+                                "(a query never waits behind a burst of readings)")
+    max_step_s: float = Field(
+        0.02, gt=0, description="the loop applies readings in steps of about this long (sized from the "
+                                "measured rate, at most max_readings_per_step), then yields")
+    max_backlog_age_s: float = Field(
+        1.0, gt=0, description="readings queued longer than this are shed (counted as dropped): under a "
+                               "flood fresh readings, liveliness, status and plans come first")
+    status_fresh_wait_s: float = Field(
+        0.01, gt=0, description="a ccd/status query waits this long for a fresh reply from the loop, "
+                                "then gets the latest snapshot (at most status_refresh_s old while "
+                                "the loop runs)")
 
 
 class ViewerConfig(_Model):

@@ -9,6 +9,9 @@ expiry, navigation) between steps. Two bounds protect memory:
 - ``max_pending_readings`` (normal overload): beyond it the **oldest** batches are shed. Fresh
   readings matter more than stale ones, and shedding in order lets the registry advance the
   sequence numbers past them, so the readings shed are counted once, as ``dropped``.
+- ``max_age_s`` (latency): batches queued longer than this are shed the same way, oldest first,
+  so under a flood the map follows the newest readings and the loop's time goes to liveliness,
+  status and plans rather than to a backlog of the past (``shed_older_than``).
 - the transport's hard bound on queued samples (the loop is not draining at all): the
   **newest** batch is refused (``refuse``). Its sequence numbers cannot be taken into account
   (older readings are still queued), so the gap it leaves is counted as ``lost`` as well.
@@ -20,6 +23,10 @@ exactly one of ``applied``, ``filtered``, ``rejected`` or ``dropped``)::
     counters.readings_in == pending_readings + counters.readings_out
 
 ``shutdown`` empties the backlog as ``dropped``, so after it nothing is unaccounted.
+
+``StepSizer`` sizes the steps: the number of readings a step may take so it lasts about a
+target time, learned from the steps measured so far (the map's cost per reading depends on the
+raster, the cones and the machine's load).
 """
 
 from __future__ import annotations
@@ -44,6 +51,7 @@ class BacklogCounters:
     readings_out: int = 0   # counted by the core (applied, filtered, rejected or dropped)
     batches_shed: int = 0   # oldest batches dropped beyond ``max_pending_readings`` or at shutdown
     batches_refused: int = 0  # newest batches refused by the transport's hard bound
+    batches_aged: int = 0   # of batches_shed: shed because they waited longer than max_age_s
 
 
 def _count(payload: bytes) -> int:
@@ -64,12 +72,15 @@ class ReadingBacklog:
         never split, so a step takes at least one batch).
     """
 
-    def __init__(self, core: MapCore, *, max_pending_readings: int, max_readings_per_step: int) -> None:
+    def __init__(self, core: MapCore, *, max_pending_readings: int, max_readings_per_step: int,
+                 max_age_s: float = float("inf")) -> None:
         self.core = core
         self.max_pending_readings = max_pending_readings
         self.max_readings_per_step = max_readings_per_step
+        self.max_age_s = max_age_s
         self.counters = BacklogCounters()
         self._queue: collections.deque[Batch] = collections.deque()
+        self._arrived: collections.deque[float] = collections.deque()  # arrival time of each queued batch
         self._queued_readings = 0
 
     @property
@@ -81,16 +92,34 @@ class ReadingBacklog:
         """Readings (by header) queued and not yet counted by the core."""
         return self._queued_readings
 
-    def push(self, batches: list[Batch]) -> None:
-        """A burst joins the queue in arrival order; the oldest batches beyond
-        ``max_pending_readings`` are shed (the newest batch is always kept)."""
+    @property
+    def oldest_arrival(self) -> float | None:
+        """When the oldest queued batch arrived (the caller's clock), None when empty."""
+        return self._arrived[0] if self._arrived else None
+
+    def push(self, batches: list[Batch], now: float = 0.0) -> None:
+        """A burst joins the queue in arrival order (``now``: its arrival, the caller's clock);
+        the oldest batches beyond ``max_pending_readings`` are shed (the newest batch is always
+        kept)."""
         for item in batches:
             n = _count(item[1])
             self._queue.append(item)
+            self._arrived.append(now)
             self._queued_readings += n
             self.counters.readings_in += n
         while self._queued_readings > self.max_pending_readings and len(self._queue) > 1:
             self._shed_oldest()
+
+    def shed_older_than(self, now: float) -> int:
+        """Shed (as dropped) the batches that arrived more than ``max_age_s`` before ``now``,
+        oldest first, keeping the newest batch; returns how many were shed."""
+        cutoff = now - self.max_age_s
+        shed = 0
+        while len(self._queue) > 1 and self._arrived[0] < cutoff:
+            self._shed_oldest()
+            shed += 1
+        self.counters.batches_aged += shed
+        return shed
 
     def refuse(self, node_id: str, payload: bytes) -> None:
         """A batch the transport could not even queue (newer than everything pending): dropped,
@@ -99,12 +128,15 @@ class ReadingBacklog:
         self.counters.batches_refused += 1
         self._through_core(lambda: self.core.drop_batch(node_id, payload, advance_seq=False))
 
-    def step(self) -> DirtyRegion:
-        """Apply the oldest batches, about ``max_readings_per_step`` readings; the map's change."""
+    def step(self, max_readings: int | None = None) -> DirtyRegion:
+        """Apply the oldest batches, about ``max_readings`` readings (at most, and by default,
+        ``max_readings_per_step``); the map's change."""
+        limit = self.max_readings_per_step if max_readings is None else min(max_readings, self.max_readings_per_step)
         head: list[Batch] = []
         n = 0
-        while self._queue and n < self.max_readings_per_step:
+        while self._queue and n < limit:
             item = self._queue.popleft()
+            self._arrived.popleft()
             head.append(item)
             n += _count(item[1])
         self._queued_readings -= n
@@ -116,12 +148,14 @@ class ReadingBacklog:
         for item in unread:
             self.counters.readings_in += _count(item[1])
             self._queue.append(item)
+            self._arrived.append(float("inf"))
             self._queued_readings += _count(item[1])
         while self._queue:
             self._shed_oldest()
 
     def _shed_oldest(self) -> None:
         node_id, payload = self._queue.popleft()
+        self._arrived.popleft()
         self._queued_readings -= _count(payload)
         self.counters.batches_shed += 1
         self._through_core(lambda: self.core.drop_batch(node_id, payload))
@@ -133,4 +167,36 @@ class ReadingBacklog:
         return out
 
 
-__all__ = ["Batch", "BacklogCounters", "ReadingBacklog"]
+class StepSizer:
+    """How many readings the next step may take so that it lasts about ``target_s``.
+
+    The cost per reading is an exponential average over the steps measured (``observe``); a
+    step may grow at most ``growth`` times over the previous size, so one cheap little step
+    (fixed costs dominate it) cannot make the next one huge. Sizes stay within
+    ``[1, max_readings]``; the first step takes ``initial``."""
+
+    def __init__(self, target_s: float, max_readings: int, *, initial: int = 1000,
+                 smoothing: float = 0.3, growth: float = 2.0) -> None:
+        self.target_s = target_s
+        self.max_readings = max_readings
+        self.smoothing = smoothing
+        self.growth = growth
+        self._size = max(1, min(initial, max_readings))
+        self._s_per_reading: float | None = None
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    def observe(self, readings: int, seconds: float) -> None:
+        """A step of ``readings`` took ``seconds``: update the cost and the next size."""
+        if readings <= 0:
+            return
+        cost = max(seconds, 0.0) / readings
+        a = self.smoothing
+        self._s_per_reading = cost if self._s_per_reading is None else (1 - a) * self._s_per_reading + a * cost
+        ideal = self.target_s / self._s_per_reading if self._s_per_reading > 0 else float(self.max_readings)
+        self._size = int(max(1, min(ideal, self.max_readings, self._size * self.growth)))
+
+
+__all__ = ["Batch", "BacklogCounters", "ReadingBacklog", "StepSizer"]

@@ -16,7 +16,9 @@ than it by more than ``cfg.planner.cheaper_fraction`` (``map_changed`` when the 
 the current path's corridor, ``cheaper_path`` when it happened elsewhere); for a new goal
 (``new_goal``); and as a periodic keep-alive of the same plan (``refresh``). A robot with no way
 to its goal gets an empty ``no_path`` plan. Sensor noise therefore does not make the plan
-flicker. Reasons are :class:`~wsn_common.protocol.PlanReason` members, no-path details
+flicker. A ``no_path`` is re-examined on every change of the robot's costs and, with a fresh
+search, at least every ``robot.stale_plan_s``: it never outlives the blockage. Reasons are
+:class:`~wsn_common.protocol.PlanReason` members, no-path details
 :class:`~wsn_common.protocol.NoPathDetail` members.
 
 Trust. Every plan carries the CCD's epoch (``ccd_epoch``); plan ids increase within it. A goal
@@ -77,6 +79,7 @@ class Navigator:
         self.U = np.ones(grid.shape)
         self.robots: dict[str, RobotTrack] = {}
         self.corridor_pts = cfg.planner.corridor_m / grid.resolution_m
+        self.no_path_rechecks = 0  # periodic fresh searches of no_path robots (_reexamine_no_path)
 
     # ---- inputs ---------------------------------------------------------------------------------
     def track(self, robot_id: str) -> RobotTrack:
@@ -108,13 +111,18 @@ class Navigator:
         tr.cost = CostField(self.grid.shape, self.grid.resolution_m, self.cfg.planner, tr.radius_m)
         tr.cost.update(self.S, self.U, None)
         self._apply_overlays(tr)
-        tr.planner = IncrementalPlanner(tr.cost.weight, tr.cost.lethal, xy_to_rc(self.grid, gx, gy),
-                                        resolution_m=self.grid.resolution_m,
-                                        cost_tolerance=self.cfg.planner.waypoint_cost_tolerance)
+        tr.planner = self._fresh_planner(tr)
         tr.plan = None
         tr.plan_path = None
         tr.corridor = None
         tr.dirty = tr.new_goal = True
+
+    def _fresh_planner(self, tr: RobotTrack) -> IncrementalPlanner:
+        """A new D* Lite search to ``tr``'s goal over its current cost field."""
+        assert tr.cost is not None and tr.goal_xy is not None, "only a robot with a goal plans"
+        return IncrementalPlanner(tr.cost.weight, tr.cost.lethal, xy_to_rc(self.grid, *tr.goal_xy),
+                                  resolution_m=self.grid.resolution_m,
+                                  cost_tolerance=self.cfg.planner.waypoint_cost_tolerance)
 
     def refuse_goal(self, robot_id: str, why: str, now: float, map_version: int) -> PathMsg:
         """Answer an impossible goal with an empty ``no_path`` plan (the robot must stop)."""
@@ -243,6 +251,7 @@ class Navigator:
         pc = self.cfg.planner
         refresh_s = self.cfg.robot.stale_plan_s / 3.0
         for tr in self.robots.values():
+            self._reexamine_no_path(tr, now)
             if (tr.planner is not None and tr.pose is not None and tr.dirty
                     and now - tr.last_plan_t >= pc.replan_min_interval_s):
                 msg = self._replan(tr, now, map_version)
@@ -254,6 +263,16 @@ class Navigator:
                 tr.last_sent_t = now
                 out.append((tr.robot_id, m))
         return out
+
+    def _reexamine_no_path(self, tr: RobotTrack, now: float) -> None:
+        """``no_path`` is never sticky: besides every change of its costs (which marks it
+        dirty), a robot on ``no_path`` is searched again from scratch at least every
+        ``robot.stale_plan_s``, so neither a missed change nor a repair's state can hold it."""
+        if (isinstance(tr.plan, NoPath) and tr.planner is not None and tr.cost is not None
+                and now - tr.last_plan_t >= self.cfg.robot.stale_plan_s):
+            tr.planner = self._fresh_planner(tr)
+            tr.dirty = True
+            self.no_path_rechecks += 1
 
     def _replan(self, tr: RobotTrack, now: float, map_version: int) -> PathMsg | None:
         cost, planner, pose = tr.cost, tr.planner, tr.pose

@@ -111,10 +111,10 @@ class TiledMapService(MapFeed):
         self.bus.liveliness_subscribe(
             k.tile_workers_all, lambda key, alive: inbox.push(WorkerLiveliness(k.last_segment(key), alive)))
         self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.to_npz), False))
-        self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(lambda: self.status().to_bytes()), True))
+        self._serve_status(k.ccd_status)
         tiling = tiling_message(self.grid, self.layout).model_copy(update={"ccd_epoch": self.ccd_epoch})
-        self._tasks = [announce_tiling(self.bus, k, tiling, self.cfg.ccd.tiling_repeat_s),
-                       self.guard.supervise("updates", self._map_updates_loop)]
+        self._tasks += [announce_tiling(self.bus, k, tiling, self.cfg.ccd.tiling_repeat_s),
+                        self.guard.supervise("updates", self._map_updates_loop)]
         self.bus.token(k.ccd_alive(self.ccd_epoch))  # last: whoever sees it finds the CCD up
         self._spawn(self._ask_placements, k.sensors_all)
         self._spawn(self._refresh_truth)

@@ -6,24 +6,33 @@ only in which keys they read and what they serve. ``MapCoreFeed`` is that common
 
 - reading samples go from the transport thread into a bounded ``AsyncInbox``, and from its
   drain into a ``ReadingBacklog`` (load shedding and accounting, sans-IO), which is applied
-  in bounded steps with a yield to the loop between them;
+  in steps of about ``ccd.max_step_s`` (``StepSizer``) with a yield to the loop between them;
+  batches older than ``ccd.max_backlog_age_s`` are shed first. So under a flood the readings
+  are shed (and counted) before the loop's other work suffers: liveliness, status, plans. The
+  short steps also bound how long the loop holds the GIL, so Zenoh's receive threads keep
+  reading (a receive thread stuck waiting for the GIL beyond the lease drops a healthy node);
 - placements (``sensors/*``, published or asked for) and node liveliness go through a second
   inbox as ``feed_messages`` dataclasses; a subclass handles its own extra messages first;
 - stale evidence is expired every ``ccd.expire_interval_s``.
 
 Every state change happens on the event loop; blocking queries run in the executor.
+
+Accounting (``docs/PROTOCOL.md``): every reading that reaches the subscriber, counted by its
+batch header under one lock (Zenoh calls the callback from one thread per link, so several at
+once), is pending or in the core's counters. Batches the inbox refuses come back on the loop
+(``AsyncInbox``), and after ``stop`` a late sample is counted as dropped at once.
 """
 
 from __future__ import annotations
 
 import asyncio
-import collections
 import logging
+import threading
 import time
 
 import numpy as np
 
-from ccd_server.mapping.backlog import Batch, ReadingBacklog
+from ccd_server.mapping.backlog import Batch, ReadingBacklog, StepSizer
 from ccd_server.mapping.map_core import MapCore
 from ccd_server.service.feed_messages import NodeLiveliness, PlacementsArrived
 from ccd_server.service.map_feed import MapFeed
@@ -46,19 +55,23 @@ class MapCoreFeed(MapFeed):
         self.bus = bus
         self.keys = Keys(cfg.network.prefix)
         self.core = core
-        self.backlog = ReadingBacklog(core, max_pending_readings=cfg.ccd.max_pending_readings,
-                                      max_readings_per_step=cfg.ccd.max_readings_per_step)
+        ccd = cfg.ccd
+        self.backlog = ReadingBacklog(core, max_pending_readings=ccd.max_pending_readings,
+                                      max_readings_per_step=ccd.max_readings_per_step,
+                                      max_age_s=ccd.max_backlog_age_s)
+        self.steps = StepSizer(ccd.max_step_s, ccd.max_readings_per_step)
         self._readings: AsyncInbox | None = None
         self._control: AsyncInbox | None = None
-        self._refused: collections.deque[Batch] = collections.deque()  # appended on the transport thread
-        self._arrived_readings = 0  # by header, counted on the transport thread
+        self._arrival_lock = threading.Lock()  # transport threads (one per link) vs each other and stop
+        self._arrived_readings = 0  # by header, under _arrival_lock
+        self._stopped = False
         self._step_scheduled = False
 
     # ---- start-up and shutdown ---------------------------------------------------------------------
     async def start(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._readings = AsyncInbox(self._loop, self.accept_burst, max_items=self.cfg.ccd.max_pending_batches,
-                                    on_overflow=self._refused.append)
+                                    on_overflow=self._on_refused)
         self._control = AsyncInbox(self._loop, self._on_control)
         k = self.keys
         self.bus.subscribe(k.sensors_all, lambda key, payload: self._control.push(PlacementsArrived(key, payload)))
@@ -69,13 +82,16 @@ class MapCoreFeed(MapFeed):
         self._spawn(self._ask_placements, k.sensors_all)
 
     async def stop(self) -> None:
-        """Stop the loops; readings still queued are counted as dropped (none go unaccounted)."""
+        """Stop the loops; readings still queued, in the inbox or the backlog, are counted as
+        dropped, and so are those that arrive later (none go unaccounted)."""
         await self._stop_tasks()
-        unread = self._readings.close() if self._readings is not None else []
+        with self._arrival_lock:  # from here on a sample is counted by _on_readings_sample itself
+            self._stopped = True
+            unread = self._readings.close() if self._readings is not None else []  # refusals: _on_refused
+            self.backlog.shutdown(unread)
         if self._control is not None:
             self._control.close()
-        self._take_refused()
-        self.backlog.shutdown(unread)
+        self._refresh_status()
 
     # ---- what the navigation service reads --------------------------------------------------------
     @property
@@ -98,37 +114,47 @@ class MapCoreFeed(MapFeed):
 
     def pending_readings(self) -> int:
         """Readings (by header) that arrived and are not yet counted by the core."""
-        return max(0, self._arrived_readings - self.backlog.counters.readings_out)
+        with self._arrival_lock:
+            return max(0, self._arrived_readings - self.backlog.counters.readings_out)
 
     # ---- readings ----------------------------------------------------------------------------------
     def _on_readings_sample(self, key: str, payload: bytes) -> None:
-        """Transport thread: queue the batch (one subscriber, one thread: the counter is safe)."""
-        self._arrived_readings += peek_reading_count(payload) or 0
-        self._readings.push((self.keys.last_segment(key), payload))
+        """Transport thread: count the batch and queue it. After ``stop`` it is counted as
+        dropped here (the loop no longer touches the backlog; the lock orders us with it)."""
+        batch = (self.keys.last_segment(key), payload)
+        with self._arrival_lock:
+            self._arrived_readings += peek_reading_count(payload) or 0
+            if self._stopped:
+                self.backlog.shutdown([batch])
+            else:
+                self._readings.push(batch)
+
+    def _on_refused(self, batches: list[Batch]) -> None:
+        """On the loop: batches the inbox refused at its hard bound (``ccd.max_pending_batches``)."""
+        for node_id, payload in batches:
+            self.backlog.refuse(node_id, payload)
 
     def accept_burst(self, batches: list[Batch]) -> None:
         """On the loop: a burst of ``(node_id, payload)`` batches as drained from the transport.
         It joins the backlog (shedding the oldest under overload) and one step is applied now
         unless steps are already scheduled."""
-        self.backlog.push(batches)
+        self.backlog.push(batches, time.monotonic())
         if not self._step_scheduled:
             self._apply_step()
 
     def _apply_step(self) -> None:
-        """One bounded step of the backlog, then yield to the loop (queries, expiry, navigation)
-        and continue, so a large backlog never stalls the service."""
+        """Shed what waited too long, apply one step of about ``ccd.max_step_s``, then yield to
+        the loop (queries, expiry, navigation) and continue, so a backlog never stalls it."""
         self._step_scheduled = False
-        self._take_refused()
-        dirty = self.backlog.step()
+        t0 = time.monotonic()
+        self.backlog.shed_older_than(t0)
+        before = self.backlog.pending_readings
+        dirty = self.backlog.step(self.steps.size)
+        self.steps.observe(before - self.backlog.pending_readings, time.monotonic() - t0)
         if self.backlog.pending_batches:
             self._step_scheduled = True
             self._loop.call_soon(self._apply_step)
         self._changed(dirty)
-
-    def _take_refused(self) -> None:
-        """Batches the inbox refused at its hard bound (``ccd.max_pending_batches``) are counted."""
-        while self._refused:
-            self.backlog.refuse(*self._refused.popleft())
 
     # ---- control messages (on the loop) ------------------------------------------------------------
     def _on_control(self, items: list) -> None:
@@ -166,9 +192,6 @@ class MapCoreFeed(MapFeed):
         while True:
             await asyncio.sleep(period)
             self._changed(self.core.expire(time.time()))
-
-    def _status_bytes(self) -> bytes:
-        return self.status().to_bytes()
 
 
 __all__ = ["MapCoreFeed"]

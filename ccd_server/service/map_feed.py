@@ -5,6 +5,12 @@ The whole-map service (``map_service.MapService``), a tile worker
 (``coordinator.TiledMapService``) all change their map on the event loop, tell listeners (the
 navigation service) what changed, answer queryables from transport threads by computing the
 reply on the loop, and run blocking queries in the executor. ``MapFeed`` holds that plumbing.
+
+``ccd/status`` has its own budget: an operator must see a CCD in trouble exactly when its loop
+is flooded. A status query asks the loop for a fresh reply but waits at most
+``ccd.status_fresh_wait_s``; otherwise it gets the snapshot a supervised task refreshes every
+``ccd.status_refresh_s`` (``_serve_status``). So a reply never waits behind a burst of
+readings, and it is at most one loop step plus ``status_refresh_s`` old.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ import numpy as np
 
 from wsn_common.config import ScenarioConfig
 from wsn_common.geometry import Grid
+from wsn_common.io.transport import Transport
 from wsn_common.protocol import MapUpdate
 from wsn_common.regions import DirtyRegion
 
@@ -96,6 +103,7 @@ class MapFeed:
     ``guard`` supervises the long-running tasks and counts the messages refused."""
 
     cfg: ScenarioConfig
+    bus: Transport
 
     def __init__(self, cfg: ScenarioConfig) -> None:
         self.cfg = cfg
@@ -107,6 +115,7 @@ class MapFeed:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task] = []
         self._update_pub = None
+        self._status_snapshot: bytes | None = None  # replaced whole (one reference): thread-safe to read
 
     def _changed(self, dirty: DirtyRegion) -> None:
         """On the loop: the map changed in ``dirty``; remember it for the next update and tell
@@ -132,6 +141,42 @@ class MapFeed:
                                  block_points=ccd.update_block_points, compress=ccd.update_compress)
                 self._update_pub.put(msg.to_bytes())
                 base = msg.map_version
+
+    def _status_bytes(self) -> bytes:
+        return self.status().to_bytes()  # type: ignore[attr-defined]  # each subclass's status()
+
+    def _refresh_status(self) -> bytes:
+        """On the loop: compute ``ccd/status`` and keep it as the snapshot."""
+        snap = self._status_bytes()
+        self._status_snapshot = snap
+        return snap
+
+    def _serve_status(self, key: str) -> None:
+        """Declare the ``ccd/status`` queryable (``key``) and start its snapshot task."""
+        self._refresh_status()
+        self.bus.queryable(key, lambda _key, _params: (self._status_reply(), True))
+        self._tasks.append(self.guard.supervise("status", self._status_loop))
+
+    async def _status_loop(self) -> None:
+        period = self.cfg.ccd.status_refresh_s
+        while True:
+            await asyncio.sleep(period)
+            self._refresh_status()
+
+    def _status_reply(self) -> bytes:
+        """Transport thread: a fresh status if the loop computes it within
+        ``ccd.status_fresh_wait_s``, else the latest snapshot (see the module docstring)."""
+        async def call():
+            return self._refresh_status()
+        fut = asyncio.run_coroutine_threadsafe(call(), self._loop)
+        try:
+            return fut.result(timeout=self.cfg.ccd.status_fresh_wait_s)
+        except TimeoutError:
+            fut.cancel()
+            snap = self._status_snapshot
+            if snap is None:  # not up yet: only possible before _serve_status
+                raise
+            return snap
 
     def _in_loop(self, fn: Callable[[], bytes]) -> bytes:
         """Run ``fn`` on the event loop and wait for it (at most ``ccd.query_reply_timeout_s``):

@@ -1,7 +1,8 @@
 """The CCD's whole-map service: every reading into one ``MapCore``, the map served (asyncio shell).
 
 Readings of ``readings/*`` go through ``MapCoreFeed``'s backlog into the core; the service
-answers ``ccd/map`` (the map file) and ``ccd/status`` by computing the reply on the loop,
+answers ``ccd/map`` (the map file) by computing the reply on the loop and ``ccd/status`` within
+its own budget (``map_feed``),
 publishes what changed on ``ccd/map/updates``, announces "untiled" on ``ccd/tiling`` so nodes
 publish on their own key, and (simulation only) keeps the nodes' world as ground truth.
 """
@@ -35,7 +36,7 @@ class MapService(MapCoreFeed):
         self.bus.subscribe(k.readings_all, self._on_readings_sample)
         self.bus.subscribe(k.world_events_all, lambda key, payload: self._control.push(WorldChanged()))
         self.bus.queryable(k.ccd_map, lambda key, params: (self._in_loop(self.core.to_npz), False))
-        self.bus.queryable(k.ccd_status, lambda key, params: (self._in_loop(self._status_bytes), True))
+        self._serve_status(k.ccd_status)
         tiling = untiled_message(self.core.grid).model_copy(update={"ccd_epoch": self.ccd_epoch})
         self._tasks += [announce_tiling(self.bus, k, tiling, self.cfg.ccd.tiling_repeat_s),
                         self.guard.supervise("updates", self._map_updates_loop)]

@@ -46,7 +46,7 @@ class TileWorkerService(MapCoreFeed):
         self.bus.subscribe(k.tile_readings_all(tid), self._on_readings_sample)
         self.bus.subscribe(k.ccd_robot_discs, lambda key, payload: self._control.push(RobotDiscsArrived(payload)))
         self.bus.queryable(k.tile_sums(tid), lambda key, params: (self._in_loop(self._all_sums), False))
-        self.bus.queryable(k.tile_status(tid), lambda key, params: (self._in_loop(self._status_bytes), True))
+        self._serve_status(k.tile_status(tid))
         self.bus.token(k.tile_worker(tid))  # after the queryables: whoever sees it can ask
         self._tasks.append(self.guard.supervise("updates", self._publish_sums_loop))
         log.info("map service up: %d sensors configured, raster %s, tile %s %s (%d sensors reach it)",

@@ -10,8 +10,8 @@ modulation x union), evaluates every threshold and robot radius on it, and write
   escape and entry radii (quantiles over layouts), the chosen setting and how it was chosen;
 - ``calibration.png``: the trade-off plot (``figures.plot_calibration``);
 - ``cspace.png``: Fig. 9 with the scenario's robot: the ``--config`` scenario's own map and the
-  c-space of its robot at its threshold, at 0.5 and at the lowest clean threshold of its setting
-  (``figures.plot_cspace``);
+  c-space of its robot at its threshold, at 0.5, at the lowest clean threshold of its setting
+  and at the lowest swept (``figures.plot_cspace``);
 
 and prints the table. Progress lines go to stderr. Layouts are shared out over ``--workers``
 spawned processes (never forked: numba and any session state stay per process); each process
@@ -193,8 +193,9 @@ def cspace_panels(cfg: ScenarioConfig, doc: dict) -> tuple[list[float], dict[flo
 
     The scenario's own ``planner.safe_threshold``, the global default 0.5 and, when the
     scenario's sensor setting was swept, the lowest swept threshold of that setting with no
-    false-safe placement (a threshold without the margin), each noted with the calibration's
-    false-safe placements and the share of layouts the robot escapes from.
+    false-safe placement (a threshold without the margin) and the lowest swept at all (what a
+    dishonest threshold would buy), each noted with the calibration's false-safe placements
+    and the share of layouts the robot escapes from.
     """
     from ccd_server.tools.calibration import Setting
 
@@ -205,6 +206,8 @@ def cspace_panels(cfg: ScenarioConfig, doc: dict) -> tuple[list[float], dict[flo
     clean = [t for t, r in sorted(rows.items()) if r["false_safe_placements"] == 0 and r["false_safe_points"] == 0]
     if clean:
         wanted.add(clean[0])
+    if rows:
+        wanted.add(min(rows))  # the most permissive threshold swept, honest or not
     notes = {}
     for t in wanted:
         r = rows.get(t)

@@ -19,7 +19,10 @@ class AsyncInbox:
 
     ``push`` is called from Zenoh threads; ``consumer(items)`` runs on the loop with everything
     buffered since the previous drain. ``max_items`` bounds memory: beyond it ``push`` refuses
-    the item and ``on_overflow(item)`` is called (so the owner can count what it dropped).
+    the item and keeps it aside; ``on_overflow(refused)`` then runs **on the loop**, in the next
+    drain (before the consumer) or in ``close``. Handing refusals over in the drain, not from
+    the transport thread, means none can be left behind when the last drain has already run
+    (the owner counts each exactly once, and never from two threads at once).
     """
 
     def __init__(
@@ -28,49 +31,56 @@ class AsyncInbox:
         consumer: Callable[[list], None],
         *,
         max_items: int = 1_000_000,
-        on_overflow: Callable[[Any], None] | None = None,
+        on_overflow: Callable[[list], None] | None = None,
     ) -> None:
         self._loop = loop
         self._consumer = consumer
         self._lock = threading.Lock()
         self._items: list = []
+        self._refused: list = []
         self._scheduled = False
         self._max = max_items
         self._on_overflow = on_overflow
         self._closed = False
 
     def push(self, item: Any) -> bool:
+        """Queue ``item``; False if it was refused (full: it reaches ``on_overflow``) or the
+        inbox is closed (then nobody will ever see it)."""
         with self._lock:
             if self._closed:
                 return False
-            if len(self._items) >= self._max:
-                full = True
+            full = len(self._items) >= self._max
+            if full:
+                if self._on_overflow is not None:
+                    self._refused.append(item)
             else:
-                full = False
                 self._items.append(item)
-                schedule = not self._scheduled
-                self._scheduled = True
-        if full:
-            if self._on_overflow is not None:
-                self._on_overflow(item)
-            return False
+            schedule = not self._scheduled
+            self._scheduled = True
         if schedule:
             try:
                 self._loop.call_soon_threadsafe(self._drain)
-            except RuntimeError:  # loop closed during shutdown
-                return False
-        return True
+            except RuntimeError:  # loop closed during shutdown: close() still returns the items
+                pass
+        return not full
 
     def _drain(self) -> None:
         with self._lock:
             items, self._items = self._items, []
+            refused, self._refused = self._refused, []
             self._scheduled = False
+        if refused and self._on_overflow is not None:
+            self._on_overflow(refused)
         if items:
             self._consumer(items)
 
     def close(self) -> list:
-        """Stop accepting; return what was still buffered."""
+        """Stop accepting; hand refused items to ``on_overflow`` and return what was still
+        buffered (on the loop)."""
         with self._lock:
             self._closed = True
             items, self._items = self._items, []
+            refused, self._refused = self._refused, []
+        if refused and self._on_overflow is not None:
+            self._on_overflow(refused)
         return items

@@ -7,7 +7,11 @@ Zenoh session is open copies its runtime threads' locks in whatever state they w
 child may get a payload on stdin (the resolved scenario as JSON, so every child runs exactly
 the parent's config) and may log into a file. ``check()`` polls each child without blocking
 and reports each exit once as a ``ChildExited``; a child with restarts left in its budget is
-started again with the same argv and payload. ``stop()`` sends SIGTERM to every child still
+started again with the same argv and payload. The budget is ``restarts`` per child in all, or,
+with ``restart_window_s``, a rate: at most ``restarts`` restarts in any window of that length
+(a long-running child may die now and then for ever, a crash loop still ends). With
+``restart_clean_exits=False`` a child that exited with status 0 finished its work and stays
+down. ``stop()`` sends SIGTERM to every child still
 running, waits until a common deadline ``stop_grace_s`` away, then SIGKILLs the stragglers.
 Signals go to the children's own pids (``Popen``), never to a process group or a name, so a
 supervisor only ever ends what it started.
@@ -22,7 +26,7 @@ import os
 import signal
 import subprocess
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 log = logging.getLogger("wsn_common.supervisor")
@@ -54,6 +58,7 @@ class _Child:
     proc: subprocess.Popen
     restarts: int = 0
     reported: bool = False  # its exit was reported and it was not restarted
+    restart_times: list[float] = field(default_factory=list)  # time.monotonic() of each restart
 
 
 class Supervisor:
@@ -69,14 +74,22 @@ class Supervisor:
         What a child is, for the log (``"tile worker"``).
     env : dict or None
         The children's environment (default: a copy of this process's).
+    restart_window_s : float or None
+        None: ``restarts`` in all per child. A number: at most ``restarts`` restarts of a child
+        within any window of this many seconds.
+    restart_clean_exits : bool
+        False: a child that exited with status 0 is not restarted.
     """
 
     def __init__(self, *, stop_grace_s: float, restarts: int = 0, kind: str = "child",
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, restart_window_s: float | None = None,
+                 restart_clean_exits: bool = True) -> None:
         self.kind = kind
         self.stop_grace_s = float(stop_grace_s)
         self.restarts = int(restarts)
         self.env = env
+        self.restart_window_s = None if restart_window_s is None else float(restart_window_s)
+        self.restart_clean_exits = bool(restart_clean_exits)
         self._children: dict[str, _Child] = {}
 
     # ---- starting ------------------------------------------------------------------------------
@@ -128,14 +141,24 @@ class Supervisor:
             if code is None or child.reported:
                 continue
             pid = child.proc.pid
-            if child.restarts < self.restarts:
+            if self._may_restart(child, code):
                 child.restarts += 1
+                child.restart_times.append(time.monotonic())
                 child.proc = self._respawn(child)
                 events.append(ChildExited(child.name, pid, code, True, child.restarts, self.restarts))
             else:
                 child.reported = True
                 events.append(ChildExited(child.name, pid, code, False, child.restarts, self.restarts))
         return events
+
+    def _may_restart(self, child: _Child, code: int) -> bool:
+        """Whether ``child``, just exited with ``code``, is within its restart budget."""
+        if code == 0 and not self.restart_clean_exits:
+            return False
+        if self.restart_window_s is None:
+            return child.restarts < self.restarts
+        since = time.monotonic() - self.restart_window_s
+        return sum(t > since for t in child.restart_times) < self.restarts
 
     def pid(self, name: str) -> int:
         """The pid of child ``name``'s current process."""

@@ -99,6 +99,11 @@ def zenoh_config(
     lst = net.listen if listen is None else listen
     con = net.connect if connect is None else connect
     conf.insert_json5("transport/link/tx/lease", str(int(net.lease_s * 1000)))
+    # a loaded machine: keep-alives often enough that one late one does not expire the lease,
+    # and a slow (but live) receiver slows its publishers instead of having its link closed
+    conf.insert_json5("transport/link/tx/keep_alive", str(int(net.keep_alive)))
+    conf.insert_json5("transport/link/tx/queue/congestion_control/block/wait_before_close",
+                      str(int(net.block_wait_before_close_s * 1e6)))
     for what, tree in overlays:
         merge_overlay(conf, tree, what)
     if lst:
