@@ -13,7 +13,7 @@ BENCH_STAMP := $(VENV)/.installed-bench
 OUT := out
 STATIC_SCENARIOS := paper_static paper_static_literal
 
-.PHONY: demo test bench venv clean figures publish-figures publish-bench
+.PHONY: demo test bench venv clean figures publish-figures publish-bench chaos
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -55,6 +55,12 @@ publish-figures: $(STAMP)
 
 publish-bench: $(BENCH_STAMP)
 	$(PY) benchmarks/run_all.py --out benchmarks/results.json
+
+# the chaos soak (issue 12): ~4 min of seeded faults on real processes; exit 0 only with 0 violations
+SEED ?= 1
+chaos: $(STAMP)
+	$(PY) -m ccd_server.tools.chaos --config configs/paper_dynamic.toml --duration-s 180 --seed $(SEED) \
+	  --robots 3 --out $(OUT)/chaos $(if $(TILES),--tiles $(TILES))
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache $(OUT)

@@ -3,6 +3,7 @@
 Plans arrive on a transport thread (``{prefix}/robots/{id}/path``) and are only queued there,
 undecoded, with the CCD liveliness tokens (``{prefix}/ccd/alive/{epoch}``); the drive loop's
 thread decodes them, so a malformed message is logged and dropped without touching the loop.
+
 Re-establishing itself (docs/PROTOCOL.md §7, "Recovery"): the robot tells the CCD its goal
 again, at most every ``robot.goal_resend_s``, whenever the CCD may not know it:
 

@@ -76,7 +76,8 @@ def _spawn_children(cfg: ScenarioConfig, args) -> int:
     is the worst child's. A child that dies (not one that finished: status 0) is restarted
     with the same share, at most ``nodes.restarts`` times within ``nodes.restart_window_s``;
     its restart announces the same node id and sensors, with sequence numbers from 0 again,
-    which the CCD takes as a stream reset (docs/PROTOCOL.md §4, §5)."""
+    which the CCD takes as a stream reset (docs/PROTOCOL.md §4, §5), and runs with the same
+    arguments (``--duration`` and ``--rounds`` count again from the restart)."""
     network_overrides(cfg, args)  # a malformed endpoint fails here, not once in every child
     # ... and so do a missing identity (--secure: child i is node{i}) and a bad --zenoh-config
     specs = [session_spec(cfg, args, node_identity(i)) for i in range(args.nodes)]

@@ -171,3 +171,19 @@ def test_step_sizer_aims_at_the_target_time_and_grows_gradually():
     for _ in range(5):
         fast.observe(fast.size, 0.0)
     assert fast.size == 500     # never beyond max_readings
+
+
+def test_shedding_keeps_every_nodes_newest_batch(core):
+    """One node's burst must not shed another's only (oldest) batch: its area would expire."""
+    b = ReadingBacklog(core, max_pending_readings=100, max_readings_per_step=1_000_000, max_age_s=0.5)
+    b.push([("n1", one_round(core, range(32, 64), 0, 1.0, np.nan))], now=0.0)
+    b.push([("n0", one_round(core, range(32), k, 1.0 + 0.01 * k, np.nan)) for k in range(6)], now=0.1)
+    # 7 x 32 queued, 100 allowed: n0's 4 oldest go, n1's only batch (the oldest of all) stays
+    assert b.counters.batches_shed == 4 and b.pending_batches == 3
+    assert b.shed_older_than(1.0) == 1  # everything is old now: n0 keeps its newest, n1 its only one
+    assert b.pending_batches == 2
+    assert_accounting(b)
+    b.step()
+    k = core.counters
+    assert k.applied == 64 and k.dropped == 5 * 32 and k.lost == 0 and k.rejected == 0
+    assert_accounting(b)

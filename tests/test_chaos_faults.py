@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import math
 import random
+from typing import Any
 
 from ccd_server.tools.chaos_faults import FaultKind, ScheduleSpec, last_fault_end_s, pick_obstacle, schedule
 
 
-def _spec(**kw) -> ScheduleSpec:
-    base = dict(duration_s=180.0, n_nodes=3, n_robots=3)
+def _spec(**kw: Any) -> ScheduleSpec:
+    base: dict[str, Any] = {"duration_s": 180.0, "n_nodes": 3, "n_robots": 3}
     base.update(kw)
     return ScheduleSpec(**base)
 

@@ -53,9 +53,9 @@ def _drive(watch, t0, t1, v_mps, x0=0.0, dt=0.05):
 def test_stale_watch_moving_after_the_stale_period_plus_braking():
     w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
     w.on_plan(0.0, True)
-    ok, x = _drive(w, 0.0, 1.6, 0.5)  # within 1.0 + 0.5 + grace
+    ok, x = _drive(w, 0.0, 1.7, 0.5)  # within 1.0 + 0.5 + grace
     assert ok == []
-    late, _ = _drive(w, 1.6, 2.0, 0.5, x)
+    late, _ = _drive(w, 1.7, 2.1, 0.5, x)
     assert late and late[0].kind == "moving_without_plan"
 
 
@@ -64,7 +64,7 @@ def test_stale_watch_a_stopped_robot_is_fine_and_fresh_plans_extend():
     w.on_plan(0.0, True)
     _drive(w, 0.0, 1.0, 0.5)
     w.on_plan(1.0, True)
-    assert _drive(w, 1.0, 2.5, 0.5)[0] == []  # the refresh at 1.0 s holds it until 2.65 s
+    assert _drive(w, 1.0, 2.7, 0.5)[0] == []  # the refresh at 1.0 s holds it until 2.75 s
     assert _drive(w, 2.5, 5.0, 0.0)[0] == []  # standing still
 
 
@@ -73,7 +73,7 @@ def test_stale_watch_no_path_means_stop_now():
     w.on_plan(0.0, True)
     w.on_plan(0.2, False)
     bad, _ = _drive(w, 0.2, 1.2, 0.5)
-    assert bad and bad[0].t > 0.2 + 0.5 + 0.15 - 1e-9
+    assert bad and bad[0].t > 0.2 + 0.5 + 0.25 - 1e-9
 
 
 def test_stale_watch_before_a_first_plan_is_not_judged():
@@ -162,3 +162,29 @@ def test_free_mask_and_reachable_see_a_sealing_wall():
     free = inv.free_mask(5.0, 5.0, 0.05, [gap], 0.1)
     assert inv.reachable(free, 0.05, (1.0, 2.5), (4.0, 2.5))
     assert not inv.reachable(free, 0.05, (2.5, 2.0), (4.0, 2.5))  # start inside the wall
+
+
+def test_stale_watch_judges_a_late_delivered_pose_by_its_stamp():
+    w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
+    w.on_plan(0.0, True)
+    w.on_pose("r0", 1.0, 0.0, 0.0, 1.0)
+    # stamped 1.1 s (still allowed to move), delivered 1 s late: not a violation
+    assert w.on_pose("r0", 1.1, 0.05, 0.0, 2.1) == []
+    for k in range(2, 9):  # poses every 0.1 s up to 1.8 s, delivered on time
+        w.on_pose("r0", 1.0 + 0.1 * k, 0.05 * k, 0.0, 1.0 + 0.1 * k)
+    assert w.on_pose("r0", 1.9, 0.45, 0.0, 1.9)[0].kind == "moving_without_plan"
+
+
+def test_stale_watch_no_speed_across_a_stalled_loop():
+    w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
+    w.on_plan(0.0, True)
+    w.on_pose("r0", 0.5, 0.0, 0.0, 0.5)
+    # the next pose 3 s later, 0.1 m on: the move may have come before the plan went stale
+    assert w.on_pose("r0", 3.5, 0.1, 0.0, 3.5) == [] and w.gaps_s == [3.0]
+    # braking resumes with the loop: allowed for brake_s + grace after the stall
+    assert w.on_pose("r0", 3.6, 0.15, 0.0, 3.6) == []
+    x = 0.15
+    for k in range(1, 8):
+        x += 0.02
+        found = w.on_pose("r0", 3.6 + 0.1 * k, x, 0.0, 3.6 + 0.1 * k)
+    assert found and found[0].kind == "moving_without_plan"  # still moving 0.7 s after the stall

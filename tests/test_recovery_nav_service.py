@@ -141,3 +141,25 @@ async def test_a_restarted_ccd_learns_the_goal_from_the_robot_and_the_robot_arri
         if second is not None:
             await second.kill()
         network.close()
+
+
+async def test_a_stalled_ccd_loop_does_not_forget_the_robots():
+    """The event loop blocked longer than the robot timeout (as by SIGSTOP): the robot stays."""
+    network = MemoryNetwork()
+    cfg = small_cfg(ccd={"robot_timeout_s": 0.5})
+    ccd = await Ccd(cfg, network).start()
+    robot = network.bus()
+    stop = asyncio.Event()
+    talking = asyncio.create_task(poses(robot, stop))
+    try:
+        robot.put(KEYS.robot_goal("r1"), GOAL.to_bytes(), command=True)
+        await wait_for(lambda: "r1" in ccd.nav.nav.robots, what="the robot known")
+        time.sleep(1.0)  # the whole loop stalls (the pose task too, so the robot "says" nothing)
+        await asyncio.sleep(0.2)
+        assert "r1" in ccd.nav.nav.robots and ccd.nav.nav.robots["r1"].goal_xy is not None
+        assert ccd.nav.stalls_credited_s > 0.9
+    finally:
+        stop.set()
+        await talking
+        await ccd.kill()
+        network.close()

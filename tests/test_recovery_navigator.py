@@ -104,3 +104,14 @@ def test_a_refused_goal_is_not_searched_again():
     out = replies(nav, 1.0 + STEP_S, 1.0 + 2.5 * STALE_S, 1)
     assert nav.no_path_rechecks == 0 and all(m.plan_id == msg.plan_id for m in out)
     assert NoPathDetail.OUTSIDE == nav.robots["a"].plan.reason  # type: ignore[union-attr]
+
+
+def test_a_stall_of_the_ccd_is_not_the_robots_silence():
+    """A CCD paused longer than ``ccd.robot_timeout_s`` must not forget its robots on resume."""
+    nav, t = driving()
+    nav.set_pose("a", nav.robots["a"].pose, now=t)  # type: ignore[arg-type]
+    timeout = CFG.ccd.robot_timeout_s
+    stall = timeout + 1.0
+    nav.credit_stall(stall)
+    assert nav.expire(t + stall + 0.5) == []
+    assert nav.expire(t + stall + timeout + 0.01) == ["a"]  # real silence still counts

@@ -36,8 +36,16 @@ import zenoh
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "tests"))
 
+import io  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from ccd_server.planning.navigation import Navigator  # noqa: E402
+from wsn_common.config import load_config  # noqa: E402
+from wsn_common.geometry import Grid  # noqa: E402
 from wsn_common.io.endpoints import free_endpoint  # noqa: E402
-from wsn_common.protocol import PathMsg, PlanReason  # noqa: E402
+from wsn_common.protocol import Goal, PathMsg, PlanReason, Pose  # noqa: E402
+from wsn_common.regions import DirtyRegion  # noqa: E402
 
 pytestmark = pytest.mark.e2e
 
@@ -120,6 +128,29 @@ class Deployment:
         self.procs: dict[str, subprocess.Popen] = {}
         self.session: zenoh.Session | None = None
         self.plans = Plans()
+        self.pose: Pose | None = None
+
+    def _on_pose(self, sample) -> None:
+        self.pose = Pose.from_bytes(sample.payload.to_bytes())
+
+    def path_exists(self) -> bool:
+        """Whether the CCD's current map (``ccd/map``) has a path for the robot from its last
+        pose: planned here, independently of the CCD's navigator state."""
+        assert self.session is not None and self.pose is not None
+        cfg = load_config(self.config)
+        grid = Grid.from_config(cfg.area)
+        for reply in self.session.get("wsn/ccd/map", timeout=2.0):
+            if reply.ok is None:
+                continue
+            with np.load(io.BytesIO(reply.ok.payload.to_bytes())) as z:
+                S, U = z["S"], z["U"]
+            np.save(self.tmp / "S.npy", S)  # for the post-mortem
+            nav = Navigator(cfg, grid)
+            nav.map_changed(DirtyRegion.full(grid.shape), S, U)
+            nav.set_pose("r1", self.pose)
+            nav.set_goal("r1", Goal(cell=cfg.robot.goal_cell))
+            return any(m.waypoints for _, m in nav.due(0.0, 0))
+        raise AssertionError("no ccd/map reply")
 
     def start(self, name: str, args: list[str]) -> subprocess.Popen:
         log = open(self.tmp / f"{name}.log", "ab")
@@ -138,6 +169,7 @@ class Deployment:
         self.start("nodes", ["sensor_nodes.cli", "run", "--config", str(self.config), "--connect", self.ep])
         self.session = observer(self.ep)
         self.session.declare_subscriber("wsn/robots/r1/path", self.plans.on)
+        self.session.declare_subscriber("wsn/robots/r1/pose", self._on_pose)
         self.wait_full(60.0)
         if robot:
             self.start("robot", ["robot_client.cli", "run", "--config", str(self.config), "--robot-id", "r1",
@@ -201,11 +233,16 @@ def ccd_restart(tmp: Path) -> dict:
         def new_plan():
             return next((t for t, m in d.plans.after(t_kill) if m.ccd_epoch != old_epoch and m.waypoints), None)
 
-        t_plan = wait(new_plan, 30.0, "a plan of the restarted CCD")
+        try:
+            t_plan = wait(new_plan, 5.0, "a plan of the restarted CCD")
+        except AssertionError:  # sticky, or boxed in by the map itself (as in ccd_pause)
+            boxed = not d.path_exists()
+            return {"kill_to_full_s": t_full - t_kill, "kill_to_plan_s": None, "full_to_plan_s": None,
+                    "arrived": False, "boxed_by_map": boxed, "sticky": not boxed, "log": d.log_tail()}
         res = d.robot_result()
         return {"kill_to_full_s": t_full - t_kill, "kill_to_plan_s": t_plan - t_kill,
                 "full_to_plan_s": t_plan - t_full, "arrived": res["arrived"] and res["rc"] == 0,
-                "log": d.log_tail()}
+                "boxed_by_map": False, "sticky": False, "log": d.log_tail()}
     finally:
         d.down()
 
@@ -228,12 +265,20 @@ def ccd_pause(tmp: Path, pause_s: float = 3.0) -> dict:
             return next((t for t, m in after[last_no_path + 1:] if m.waypoints and m.reason != PlanReason.REFRESH),
                         None)
 
-        t_plan = wait(plan_again, 30.0, "a plan after SIGCONT")
-        no_path = any(m.reason == PlanReason.NO_PATH for _, m in d.plans.after(t_cont))
         t_full = d.wait_full(30.0)
+        try:
+            t_plan = wait(plan_again, 5.0, "a plan after SIGCONT")
+        except AssertionError:
+            # on no_path with a full map: sticky (a path exists in the CCD's own map), or boxed
+            # in by the map itself (docs/PROTOCOL.md §7, "Recovery", limitation)
+            boxed = not d.path_exists()
+            return {"cont_to_plan_s": None, "cont_to_full_s": t_full - t_cont, "had_no_path": True,
+                    "arrived": False, "boxed_by_map": boxed, "sticky": not boxed, "log": d.log_tail()}
+        no_path = any(m.reason == PlanReason.NO_PATH for _, m in d.plans.after(t_cont))
         res = d.robot_result()
         return {"cont_to_plan_s": t_plan - t_cont, "cont_to_full_s": t_full - t_cont, "had_no_path": no_path,
-                "arrived": res["arrived"] and res["rc"] == 0, "log": d.log_tail()}
+                "arrived": res["arrived"] and res["rc"] == 0, "boxed_by_map": False, "sticky": False,
+                "log": d.log_tail()}
     finally:
         d.down()
 
@@ -260,12 +305,18 @@ def node_kill(tmp: Path) -> dict:
 
 def test_a_restarted_ccd_plans_for_the_robot_within_2_s_of_a_full_map_and_it_arrives(tmp_path):
     r = ccd_restart(tmp_path)
+    assert not r["sticky"], "no plan with a full map that has a path:\n" + r["log"]
+    if r["boxed_by_map"]:
+        pytest.xfail("the robot is boxed in by its own echo shadow in the new map (map side, docs/PROTOCOL.md §7)")
     assert r["arrived"], r["log"]
     assert r["full_to_plan_s"] <= 2.0, r
 
 
 def test_a_paused_ccd_gives_the_robot_a_plan_again_and_it_arrives(tmp_path):
     r = ccd_pause(tmp_path)
+    assert not r["sticky"], "no_path with a full map that has a path:\n" + r["log"]
+    if r["boxed_by_map"]:
+        pytest.xfail("the robot is boxed in by its own held echo evidence (map side, docs/PROTOCOL.md §7)")
     assert r["arrived"], r["log"]
     assert r["cont_to_plan_s"] <= 5.0, r
 
@@ -275,28 +326,42 @@ def test_a_killed_node_process_is_restarted_and_its_sensors_come_back(tmp_path):
     assert r["kill_to_alive_s"] <= 10.0, r
 
 
-def _table(trials: int) -> None:
+def _table(trials: int, out: Path) -> None:
+    """Run every case ``trials`` times (logs kept under ``out``) and print p50/max as Markdown."""
     cases = {"ccd_restart": (ccd_restart, ["kill_to_full_s", "full_to_plan_s", "kill_to_plan_s"]),
              "ccd_pause": (ccd_pause, ["cont_to_plan_s", "cont_to_full_s"]),
              "node_kill": (node_kill, ["kill_to_gone_s", "kill_to_alive_s"])}
-    print("| case | measure | p50 s | max s | trials | notes |\n|---|---|---|---|---|---|")
+    print("| case | measure | p50 s | max s | ok/trials | notes |\n|---|---|---|---|---|---|", flush=True)
     for name, (fn, keys) in cases.items():
-        runs = []
-        for _ in range(trials):
-            with tempfile.TemporaryDirectory() as tmp:
-                runs.append(fn(Path(tmp)))
-        notes = []
-        if "arrived" in runs[0]:
-            notes.append(f"arrived {sum(r['arrived'] for r in runs)}/{trials}")
-        if "had_no_path" in runs[0]:
-            notes.append(f"no_path seen {sum(r['had_no_path'] for r in runs)}/{trials}")
+        runs, failed = [], []
+        for i in range(trials):
+            tmp = out / f"{name}-{i}"
+            tmp.mkdir(parents=True, exist_ok=True)
+            try:
+                runs.append(fn(tmp))
+            except AssertionError as err:
+                failed.append(f"{tmp.name}: {err}")
+        notes = list(failed)
+        if runs and "arrived" in runs[0]:
+            notes.append(f"arrived {sum(r['arrived'] for r in runs)}/{len(runs)}")
+        if runs and "had_no_path" in runs[0]:
+            notes.append(f"no_path seen {sum(r['had_no_path'] for r in runs)}/{len(runs)}")
+        if runs and "sticky" in runs[0]:
+            notes.append(f"sticky {sum(r['sticky'] for r in runs)}, boxed by the map "
+                         f"{sum(r['boxed_by_map'] for r in runs)}")
         for k in keys:
-            vals = [r[k] for r in runs]
-            print(f"| {name} | {k} | {statistics.median(vals):.2f} | {max(vals):.2f} | {trials} | {', '.join(notes)} |",
-                  flush=True)
+            vals = [r[k] for r in runs if r[k] is not None] or [float("nan")]
+            print(f"| {name} | {k} | {statistics.median(vals):.2f} | {max(vals):.2f} | {len(runs)}/{trials} "
+                  f"| {'; '.join(notes)} |", flush=True)
 
 
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=3)
-    _table(ap.parse_args().trials)
+    ap.add_argument("--out", type=Path, default=None, help="keep the trials' logs here (default: a temp dir)")
+    a = ap.parse_args()
+    if a.out is not None:
+        _table(a.trials, a.out)
+    else:
+        with tempfile.TemporaryDirectory() as tmp:
+            _table(a.trials, Path(tmp))

@@ -354,12 +354,19 @@ class CcdConfig(_Model):
         0.02, gt=0, description="the loop applies readings in steps of about this long (sized from the "
                                 "measured rate, at most max_readings_per_step), then yields")
     max_backlog_age_s: float = Field(
-        1.0, gt=0, description="readings queued longer than this are shed (counted as dropped): under a "
+        0.2, gt=0, description="readings queued longer than this are shed (counted as dropped): under a "
                                "flood fresh readings, liveliness, status and plans come first")
+    map_notify_interval_s: float = Field(
+        0.05, ge=0, description="map changes reach the navigation at most this often (accumulated in "
+                                "between): a flood of small steps costs it no more than the nodes' "
+                                "normal rate does")
     status_fresh_wait_s: float = Field(
         0.01, gt=0, description="a ccd/status query waits this long for a fresh reply from the loop, "
                                 "then gets the latest snapshot (at most status_refresh_s old while "
                                 "the loop runs)")
+    nav_stall_credit_after_s: float = Field(
+        0.25, gt=0, description="a navigation-loop gap beyond this (the CCD paused or starved) is "
+                                "not counted as the robots' silence (ccd.robot_timeout_s)")
 
 
 class ViewerConfig(_Model):

@@ -6,7 +6,8 @@ in arrival order and applies them to a ``MapCore`` in steps of about
 ``max_readings_per_step`` readings, so the service can yield to its event loop (queries,
 expiry, navigation) between steps. Two bounds protect memory:
 
-- ``max_pending_readings`` (normal overload): beyond it the **oldest** batches are shed. Fresh
+- ``max_pending_readings`` (normal overload): beyond it the **oldest** batches are shed, except
+  a node's newest queued batch (every node keeps its freshest readings). Fresh
   readings matter more than stale ones, and shedding in order lets the registry advance the
   sequence numbers past them, so the readings shed are counted once, as ``dropped``.
 - ``max_age_s`` (latency): batches queued longer than this are shed the same way, oldest first,
@@ -32,7 +33,7 @@ raster, the cones and the machine's load).
 from __future__ import annotations
 
 import collections
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from ccd_server.mapping.map_core import MapCore
@@ -82,6 +83,7 @@ class ReadingBacklog:
         self._queue: collections.deque[Batch] = collections.deque()
         self._arrived: collections.deque[float] = collections.deque()  # arrival time of each queued batch
         self._queued_readings = 0
+        self._per_node: collections.Counter[str] = collections.Counter()  # queued batches by node
 
     @property
     def pending_batches(self) -> int:
@@ -105,21 +107,39 @@ class ReadingBacklog:
             n = _count(item[1])
             self._queue.append(item)
             self._arrived.append(now)
+            self._per_node[item[0]] += 1
             self._queued_readings += n
             self.counters.readings_in += n
-        while self._queued_readings > self.max_pending_readings and len(self._queue) > 1:
-            self._shed_oldest()
+        if self._queued_readings > self.max_pending_readings:
+            self._shed_while(lambda: self._queued_readings > self.max_pending_readings)
 
     def shed_older_than(self, now: float) -> int:
         """Shed (as dropped) the batches that arrived more than ``max_age_s`` before ``now``,
         oldest first, keeping the newest batch; returns how many were shed."""
         cutoff = now - self.max_age_s
-        shed = 0
-        while len(self._queue) > 1 and self._arrived[0] < cutoff:
-            self._shed_oldest()
-            shed += 1
+        if not self._arrived or self._arrived[0] >= cutoff:
+            return 0
+        shed = self._shed_while(lambda: self._arrived[0] < cutoff)
         self.counters.batches_aged += shed
         return shed
+
+    def _shed_while(self, more: Callable[[], bool]) -> int:
+        """Shed from the oldest while ``more()``, but never a node's newest queued batch: under
+        a flood every node keeps its latest readings in the map (one node's burst cannot make
+        another's evidence expire), and each node's batches still leave in its own order."""
+        kept: list[tuple[Batch, float]] = []
+        shed: list[Batch] = []
+        while self._queue and more():
+            node_id = self._queue[0][0]
+            if self._per_node[node_id] == 1:
+                kept.append((self._queue.popleft(), self._arrived.popleft()))
+                continue
+            shed.append(self._pop_oldest())
+        for item, t in reversed(kept):
+            self._queue.appendleft(item)
+            self._arrived.appendleft(t)
+        self._drop(shed)
+        return len(shed)
 
     def refuse(self, node_id: str, payload: bytes) -> None:
         """A batch the transport could not even queue (newer than everything pending): dropped,
@@ -137,6 +157,7 @@ class ReadingBacklog:
         while self._queue and n < limit:
             item = self._queue.popleft()
             self._arrived.popleft()
+            self._drop_node_count(item[0])
             head.append(item)
             n += _count(item[1])
         self._queued_readings -= n
@@ -149,16 +170,35 @@ class ReadingBacklog:
             self.counters.readings_in += _count(item[1])
             self._queue.append(item)
             self._arrived.append(float("inf"))
+            self._per_node[item[0]] += 1
             self._queued_readings += _count(item[1])
-        while self._queue:
-            self._shed_oldest()
+        self._drop([self._pop_oldest() for _ in range(len(self._queue))])
 
-    def _shed_oldest(self) -> None:
-        node_id, payload = self._queue.popleft()
+    def _pop_oldest(self) -> Batch:
+        item = self._queue.popleft()
         self._arrived.popleft()
-        self._queued_readings -= _count(payload)
-        self.counters.batches_shed += 1
-        self._through_core(lambda: self.core.drop_batch(node_id, payload))
+        self._drop_node_count(item[0])
+        self._queued_readings -= _count(item[1])
+        return item
+
+    def _drop(self, shed: list[Batch]) -> None:
+        """Count ``shed`` (oldest first) as dropped, node by node in one call each (cheap: a
+        flood sheds thousands of batches a second)."""
+        if not shed:
+            return
+        self.counters.batches_shed += len(shed)
+        by_node: dict[str, list[bytes]] = {}
+        for node_id, payload in shed:
+            by_node.setdefault(node_id, []).append(payload)
+        for node_id, payloads in by_node.items():
+            self._through_core(lambda: self.core.drop_batches(node_id, payloads))
+
+    def _drop_node_count(self, node_id: str) -> None:
+        left = self._per_node[node_id] - 1
+        if left:
+            self._per_node[node_id] = left
+        else:
+            del self._per_node[node_id]
 
     def _through_core(self, fn):
         before = self.core.counters.received

@@ -29,7 +29,8 @@ from wsn_common.errors import ConfigError, MessageError
 from wsn_common.cone_footprints import ConeFootprints
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, scenario_sensors
-from wsn_common.protocol import CcdStatus, SensorAnnouncement, decode_readings, peek_reading_count
+from wsn_common.protocol import (PROTOCOL_VERSION, READING_DTYPE, READING_SIZE, READINGS_HEADER_SIZE, CcdStatus,
+                                 SensorAnnouncement, decode_readings, peek_reading_count)
 from wsn_common.regions import DirtyRegion
 from ccd_server.mapping.registry import AnnounceResult, SensorRegistry
 from ccd_server.mapping.robot_filter import robot_explained
@@ -140,6 +141,27 @@ class MapCore:
         self.counters.dropped += int(records.shape[0])
         if advance_seq:
             self.registry.skip(node_id, records)
+
+    def drop_batches(self, node_id: str, payloads: list[bytes]) -> None:
+        """``drop_batch`` (with ``advance_seq``) for many batches of one node at once, oldest
+        first: under a flood the CCD sheds thousands of batches a second, so the well-formed
+        ones are read as one array and the sequence numbers advanced in one call (per batch,
+        decoding and skipping cost several times what receiving it did)."""
+        good: list[memoryview] = []
+        for payload in payloads:
+            n = peek_reading_count(payload)
+            if (n is None or len(payload) != READINGS_HEADER_SIZE + n * READING_SIZE
+                    or payload[4] != PROTOCOL_VERSION):
+                self.drop_batch(node_id, payload)  # malformed: counted as drop_batch counts it
+            else:
+                good.append(memoryview(payload)[READINGS_HEADER_SIZE:])
+        if not good:
+            return
+        records = np.frombuffer(b"".join(good), dtype=READING_DTYPE)
+        self.counters.batches += len(good)
+        self.counters.received += int(records.shape[0])
+        self.counters.dropped += int(records.shape[0])
+        self.registry.skip(node_id, records)
 
     def on_batches(self, batches: list[tuple[str, bytes]]) -> DirtyRegion:
         """Decode, validate, filter and apply a burst of ``(node_id, payload)`` batches.

@@ -166,6 +166,15 @@ class Navigator:
                     self._apply_overlays(other)
         return gone
 
+    def credit_stall(self, stall_s: float) -> None:
+        """The CCD itself was not running for ``stall_s`` (paused, starved): it heard nothing
+        then because it listened to nothing, so that time does not count as the robots'
+        silence. Without this a CCD resumed after ``ccd.robot_timeout_s`` forgets every robot
+        at its first tick, before their queued poses arrive, and its echo filter with them."""
+        if stall_s > 0:
+            for tr in self.robots.values():
+                tr.last_heard_t += stall_s
+
     def _apply_overlays(self, tr: RobotTrack) -> None:
         cost = tr.cost
         if cost is None:

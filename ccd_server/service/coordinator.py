@@ -224,7 +224,7 @@ class TiledMapService(MapFeed):
             self.workers_alive.discard(tile_id)
             log.warning("tile worker %s is gone: its tile %s is indeterminate until it is back",
                         tile_id, tile.region.as_list())
-            self._changed(self.map.clear(tile.region))
+            self._changed(self.map.clear(tile.region), urgent=True)
 
     # ---- background queries -------------------------------------------------------------------
     def _ask_placements(self, selector: str) -> None:

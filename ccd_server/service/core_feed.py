@@ -178,7 +178,7 @@ class MapCoreFeed(MapFeed):
                 self.core.on_node_alive(msg.node_id)
                 self._spawn(self._ask_placements, self.keys.sensors(msg.node_id))
             else:
-                self._changed(self.core.on_node_dead(msg.node_id))
+                self._changed(self.core.on_node_dead(msg.node_id), urgent=True)
         else:
             log.error("no handler for control message %r", msg)
 

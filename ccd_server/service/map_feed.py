@@ -112,19 +112,39 @@ class MapFeed:
         self.map_listeners: list[Callable[[DirtyRegion], None]] = []
         self.robot_ids: Callable[[], list[str]] = lambda: []
         self._pending_update = DirtyRegion.none()
+        self._pending_listen = DirtyRegion.none()
+        self._listen_at = 0.0  # monotonic time the listeners were last told
+        self._listen_scheduled = False
         self._loop: asyncio.AbstractEventLoop | None = None
         self._tasks: list[asyncio.Task] = []
         self._update_pub = None
         self._status_snapshot: bytes | None = None  # replaced whole (one reference): thread-safe to read
 
-    def _changed(self, dirty: DirtyRegion) -> None:
+    def _changed(self, dirty: DirtyRegion, *, urgent: bool = False) -> None:
         """On the loop: the map changed in ``dirty``; remember it for the next update and tell
-        the listeners."""
+        the listeners, at most every ``ccd.map_notify_interval_s`` (the changes in between are
+        joined): under a flood the map changes after every short step, and each change costs
+        the navigation a costmap update and a replan. ``urgent`` (evidence lost: a dead node or
+        tile worker) tells them at once: what no live sensor sees must never stay safe."""
         if dirty.is_empty:
             return
         self._pending_update = self._pending_update.union(dirty)
+        self._pending_listen = self._pending_listen.union(dirty)
+        wait = self._listen_at + self.cfg.ccd.map_notify_interval_s - time.monotonic()
+        if urgent or wait <= 0 or self._loop is None:
+            self._notify_listeners()
+        elif not self._listen_scheduled:
+            self._listen_scheduled = True
+            self._loop.call_later(wait, self._notify_listeners)
+
+    def _notify_listeners(self) -> None:
+        self._listen_scheduled = False
+        region, self._pending_listen = self._pending_listen, DirtyRegion.none()
+        self._listen_at = time.monotonic()
+        if region.is_empty:
+            return
         for fn in self.map_listeners:
-            fn(dirty)
+            fn(region)
 
     async def _map_updates_loop(self) -> None:
         """``ccd/map/updates``: the blocks whose 8-bit safe levels changed since the previous

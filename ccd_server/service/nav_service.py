@@ -10,6 +10,13 @@ is refused and counted, never answered on a key that cannot exist), malformed an
 messages are counted in ``ccd/status`` by key class, and the loop runs under the map
 service's ``TaskGuard``: if it dies anyway it is logged, restarted and counted
 (``task_restarts``). Plans carry the map service's ``ccd_epoch``.
+
+Recovery (docs/PROTOCOL.md §7): a gap between two ticks longer than
+``ccd.nav_stall_credit_after_s`` means the CCD was paused or starved; that time is credited to
+every robot (``Navigator.credit_stall``), so a resumed CCD does not forget the robots it could
+not hear. Robots the CCD does not know (a new epoch, or forgotten) tell it their goal again
+themselves (``robot_client.ccd_navigation``), and a ``no_path`` is re-examined at least every
+``robot.stale_plan_s`` (``Navigator``).
 """
 
 from __future__ import annotations
@@ -62,6 +69,7 @@ class NavService:
         self._task: asyncio.Task | None = None
         self._inbox: AsyncInbox | None = None
         self.malformed = 0
+        self.stalls_credited_s = 0.0  # loop gaps not counted as robot silence (_loop)
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
@@ -138,8 +146,16 @@ class NavService:
         return self._pubs[rid]
 
     async def _loop(self) -> None:
+        tick_s = self.cfg.ccd.nav_tick_s
+        last_tick = time.monotonic()
         while True:
-            await asyncio.sleep(self.cfg.ccd.nav_tick_s)
+            await asyncio.sleep(tick_s)
+            tick = time.monotonic()
+            stall_s = tick - last_tick - tick_s
+            last_tick = tick
+            if stall_s > self.cfg.ccd.nav_stall_credit_after_s:  # paused or starved: not the robots' silence
+                self.nav.credit_stall(stall_s)
+                self.stalls_credited_s += stall_s
             self._sync_map()
             now = time.time()
             gone = self.nav.expire(now)

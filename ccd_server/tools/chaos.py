@@ -29,12 +29,14 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import sys
 import threading
 import time
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -113,17 +115,21 @@ class Soak:
         self.lock = threading.Lock()
         self.events: list[tuple[float, str, str, object]] = []  # (t, kind, robot, payload)
         self.names: dict[str, str] = {}  # role -> current Supervisor child name
-        self.gen = defaultdict(int)
+        self.gen: defaultdict[str, int] = defaultdict(int)
         self.node_down = [inv.Downtime() for _ in range(args.nodes)]
         self.node_sensors = [node_share(self.n_sensors, args.nodes, i) for i in range(args.nodes)]
-        self.obstacles: dict[str, dict] = {}  # what is in the world now (contacts are checked against it)
+        self.obstacles: dict[str, dict[str, Any]] = {}  # what is in the world now (contacts are checked against it)
         self.config_shapes = {o.id: o.shape.model_dump() for o in cfg.world.obstacles}
         self.removed: set[str] = set()
+        self.exempt: set[tuple[str, str]] = set()  # (robot, wall) pairs: the wall appeared on the robot
         self.poses: dict[str, tuple[float, float]] = {}
         self.pose_t: dict[str, float] = {}
         self.stale = {r: inv.StaleWatch(cfg.robot.stale_plan_s, cfg.robot.max_speed_mps / cfg.robot.max_accel_mps2)
                       for r in self.robot_ids}
         self.last_plan_t: dict[str, float] = {}
+        self.nopath_since: dict[str, float] = {}  # robots on no_path since then
+        self.stuck_maps: list[str] = []  # maps saved when a robot had been on no_path for 10 s
+        self.plan_log: list[tuple] = []  # (t, robot, reason, waypoints, detail) of every plan seen
         self.last_plan: dict[str, dict] = {}  # the latest plan message per robot (for the report)
         self.goal: dict[str, tuple[float, float]] = {}
         self.leg_start: dict[str, float] = {}
@@ -133,7 +139,7 @@ class Soak:
         self.killed_robot: set[str] = set()
         self.violations: list[inv.Violation] = []
         self._last_v: dict[tuple[str, str], float] = {}
-        self.n_samples = defaultdict(int)
+        self.n_samples: defaultdict[str, int] = defaultdict(int)
         self.status: dict | None = None
         self.status_t = 0.0
         self.status_lat: list[float] = []
@@ -141,8 +147,8 @@ class Soak:
         self.maps: list[tuple[float, float, np.ndarray]] = []  # latest (t_req, t_reply, S) only
         self.proc_series: dict[str, list[tuple[float, int, float]]] = defaultdict(list)
         self.seen_pids: dict[int, str] = {}
-        self.fault_log: list[dict] = []
-        self.pending: list[dict] = []  # faults whose recovery is not yet seen
+        self.fault_log: list[dict[str, Any]] = []
+        self.pending: list[dict[str, Any]] = []  # faults whose recovery is not yet seen
         self.stop = threading.Event()
         self.resend_at: list[float] = []
         res = cfg.area.resolution_m
@@ -195,7 +201,8 @@ class Soak:
         self._start(rid, [sys.executable, "-m", "robot_client.cli", "run", "--config", self.args.config,
                           "--robot-id", rid, "--connect", self.ep, "--start", f"{start[0]:.4f},{start[1]:.4f}",
                           "--goal", f"{goal[0]:.4f},{goal[1]:.4f}", "--duration", str(self.args.leg_timeout_s),
-                          "--epoch", repr(self.epoch), "--log-level", "INFO"])
+                          "--epoch", repr(self.epoch), "--log-level", "INFO",
+                          "--trace", str(self.workdir / f"{rid}_{self.gen[rid] + 1}_trace.json")])
 
     # ---- world ----------------------------------------------------------------------------------------
     def _world_shapes(self, *, all_config: bool) -> list[dict]:
@@ -239,8 +246,14 @@ class Soak:
         ev = WorldEvent.from_bytes(payload)
         with self.lock:
             if ev.op in ("appeared", "added") and ev.obstacle_id in self.config_shapes \
-                    and ev.obstacle_id not in self.removed:
-                self.obstacles.setdefault(ev.obstacle_id, self.config_shapes[ev.obstacle_id])
+                    and ev.obstacle_id not in self.removed and ev.obstacle_id not in self.obstacles:
+                shape = self.config_shapes[ev.obstacle_id]
+                self.obstacles[ev.obstacle_id] = shape
+                # the scenario's walls appear where they are, robots or not: a robot they appear
+                # on is not judged against that wall until it is clear of it
+                for rid, (x, y) in self.poses.items():
+                    if inv.shape_distance_m(shape, x, y) < self.radius + 0.05:
+                        self.exempt.add((rid, ev.obstacle_id))
 
     def poll_ccd(self, bus: Bus) -> None:
         """Thread: status every ``--status-s``, map every ``--map-s`` (each a blocking query)."""
@@ -274,6 +287,14 @@ class Soak:
             self.n_samples["map"] += 1
             self._flag(inv.unseen_safe(t_reply, safe, thr, self.masks, live), "map")
             self.maps = [(t_req, t_reply, safe)]
+            stuck = [r for r, since in list(self.nopath_since.items()) if t_reply - since > 10.0]
+        for rid in stuck:  # evidence: what the map said while a robot sat on no_path
+            name = f"stuck_{rid}_{self.gen[rid]}.npz"
+            if name not in self.stuck_maps:
+                self.stuck_maps.append(name)
+                np.savez_compressed(self.workdir / name, S=safe, pose=np.asarray(self.poses.get(rid, (np.nan, np.nan))),
+                                    goal=np.asarray(self.goal.get(rid, (np.nan, np.nan))),
+                                    others=np.asarray([p for r, p in self.poses.items() if r != rid]))
         self._obstacle_recovery(t_reply, safe, thr)
 
     def _obstacle_recovery(self, t: float, safe: np.ndarray, thr: float) -> None:
@@ -304,10 +325,16 @@ class Soak:
             if kind == "path":
                 assert isinstance(msg, PathMsg)
                 self.stale[rid].on_plan(t, bool(msg.waypoints))
+                if len(self.plan_log) < 20000:
+                    self.plan_log.append((round(t - getattr(self, "t_warm", t), 3), rid, str(msg.reason),
+                                          len(msg.waypoints), msg.detail))
                 self.last_plan[rid] = {"t": round(t - getattr(self, "t_warm", t), 2), "reason": str(msg.reason),
                                        "detail": msg.detail, "epoch": msg.ccd_epoch, "map_version": msg.map_version}
                 if msg.waypoints:
                     self.last_plan_t[rid] = t
+                    self.nopath_since.pop(rid, None)
+                else:
+                    self.nopath_since.setdefault(rid, t)
             else:
                 assert isinstance(msg, Pose)
                 self.n_samples["pose"] += 1
@@ -316,13 +343,23 @@ class Soak:
                     self.leg_first_pose.setdefault(rid, t)
                 self._flag(self.stale[rid].on_pose(rid, msg.stamp, msg.x, msg.y, t), rid)
                 with self.lock:
-                    obstacles = dict(self.obstacles)
+                    for key in [e for e in self.exempt if e[0] == rid]:
+                        if inv.shape_distance_m(self.obstacles.get(key[1], self.config_shapes[key[1]]),
+                                                msg.x, msg.y) >= self.radius + 0.05:
+                            self.exempt.discard(key)
+                    obstacles = {o: sh for o, sh in self.obstacles.items() if (rid, o) not in self.exempt}
                 self._flag(inv.obstacle_contacts(t, {rid: (msg.x, msg.y)}, obstacles, self.radius,
                                                  self.args.contact_tolerance_m), rid)
 
     def check_contacts(self, t: float) -> None:
         # a killed robot still stands where it stopped: its last pose stays in the check
-        self._flag(inv.robot_contacts(t, dict(self.poses), self.radius, self.args.contact_tolerance_m))
+        for v in inv.robot_contacts(t, dict(self.poses), self.radius, self.args.contact_tolerance_m):
+            pair = v.detail.split(" are ")[0]
+            a, b = pair.split(" and ")
+            evidence = "; ".join(
+                f"{r} {self.stale[r].speed_mps:.2f} m/s, goal {self.goal.get(r)}, process "
+                f"{'up' if self._pid(r) else 'down'}, last plan {self.last_plan.get(r)}" for r in (a, b))
+            self._flag([inv.Violation(v.kind, v.t, f"{v.detail} ({evidence})")], pair)
 
     def sample_procs(self, t: float) -> None:
         roots = {pid for pid in (self._pid(r) for r in list(self.names)) if pid is not None}
@@ -357,9 +394,9 @@ class Soak:
             self.start_leg(role, start, self.choose_goal(role, start))
 
     # ---- faults -----------------------------------------------------------------------------------------------
-    def inject(self, f: Fault, bus: Bus) -> dict:
+    def inject(self, f: Fault, bus: Bus) -> dict[str, Any]:
         now = time.time()
-        rec = {"kind": f.kind, "target": f.target, "t": round(now - self.t_warm, 2), "hold_s": f.hold_s,
+        rec: dict[str, Any] = {"kind": f.kind, "target": f.target, "t": round(now - self.t_warm, 2), "hold_s": f.hold_s,
                "t_end": now + f.hold_s, "recovery_s": None}
         if f.kind in (FaultKind.KILL_NODE, FaultKind.PAUSE_NODE):
             i = int(f.target)
@@ -420,17 +457,19 @@ class Soak:
             rec["rect"] = rect
         elif f.kind == FaultKind.REMOVE_OBSTACLE:
             with self.lock:
-                shape = self.obstacles.pop(f.target, None)
+                gone = self.obstacles.pop(f.target, None)
                 self.removed.add(f.target)
-            if shape is None:
+            if gone is None:
                 rec["skipped"] = True
                 return rec
             bus.put(self.keys.world_commands, WorldCommand(op="remove", id=f.target).to_bytes(), command=True)
-            rec["rect"] = (*shape["min"], *shape["max"])
+            rec["rect"] = (*gone["min"], *gone["max"])
+            self.pending = [p for p in self.pending  # an add not yet seen in the map stays unrecovered
+                            if not (p["kind"] == FaultKind.ADD_OBSTACLE and p["target"] == f.target)]
         rec["robots_driving"] = [r for r in self.robot_ids if self._pid(r) is not None]
         return rec
 
-    def restore(self, rec: dict, bus: Bus) -> None:
+    def restore(self, rec: dict[str, Any], bus: Bus) -> None:
         """The end of a held fault: restart or SIGCONT what it took down."""
         kind, now = rec["kind"], time.time()
         if kind in (FaultKind.KILL_NODE, FaultKind.PAUSE_NODE):
@@ -563,6 +602,7 @@ class Soak:
 
     def _finish(self, bus: Bus, faults: list[Fault], t0: float) -> dict:
         args, now = self.args, time.time()
+        self.stop.set()  # no more map checks: the nodes stop next, and their area goes unknown
         self.handle_events()
         done = [f for f in self.fault_log if not f.get("skipped")]
         last = max((f["t_end"] for f in done), default=t0)
@@ -618,7 +658,9 @@ class Soak:
             "faults": by_kind, "violations_by_kind": dict(vk), "violations": [v.__dict__ for v in self.violations[:200]],
             "arrivals": {r: len(self.arrivals.get(r, [])) for r in self.robot_ids}, "legs_failed": self.legs_failed,
             "last_plan": self.last_plan, "goals": self.goal, "last_poses": self.poses,
-            "obstacles_at_end": self.obstacles,
+            "obstacles_at_end": self.obstacles, "plan_log": self.plan_log, "stuck_maps": self.stuck_maps,
+            "robot_loop_stalls": {r: {"count": len(w.gaps_s), "max_s": round(max(w.gaps_s, default=0.0), 2)}
+                                  for r, w in self.stale.items()},
             "status_latency": inv.percentiles(self.status_lat), "status_failures": self.status_fail,
             "samples": dict(self.n_samples), "final_status": final,
             "fault_log": [{k: (round(v - t0, 2) if k == "t_end" else v) for k, v in f.items() if k != "legs"}
@@ -638,6 +680,7 @@ def print_table(rep: dict) -> None:
                  "accounting", "fd_leak", "rss_leak", "orphan"):
         print(f"{kind} | {rep['violations_by_kind'].get(kind, 0)}")
     print(f"\narrivals: {rep['arrivals']} ({len(rep['legs_failed'])} legs ended without arriving)")
+    print(f"robot loop stalls (no pose for > 0.3 s): {rep['robot_loop_stalls']}")
     sl = rep["status_latency"]
     print(f"ccd/status: p50 {sl['p50']} s, p95 {sl['p95']} s, max {sl['max']} s, "
           f"{rep['status_failures']} unanswered while the CCD ran; samples {rep['samples']}")
@@ -688,6 +731,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--nodes {args.nodes}: the scenario has only {len(scenario_sensors(cfg))} sensors")
     out = Path(args.out)
     workdir = out / f"logs_seed{args.seed}"
+    if workdir.is_dir():  # this seed's previous run: its traces must not mix with this one's
+        shutil.rmtree(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     soak = Soak(cfg, args, workdir)
     try:
@@ -699,6 +744,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         soak.procs.stop()
     print_table(rep)
+    if soak.maps:  # the last map's safe set, for the evidence of any violation
+        np.savez_compressed(out / f"last_map_seed{args.seed}.npz", S=soak.maps[-1][2])
     path = out / f"chaos_seed{args.seed}.json"
     path.write_text(json.dumps(rep, indent=1, default=str))
     _say(f"report in {path}")

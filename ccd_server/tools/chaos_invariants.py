@@ -14,6 +14,7 @@ Shapes are the config's obstacle shapes as plain dicts (``{"type": "rect", "min"
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -92,7 +93,10 @@ class StaleWatch:
     stale_s: float
     brake_s: float
     stop_speed_mps: float = 0.005
-    grace_s: float = 0.15  # sampling and delivery jitter
+    grace_s: float = 0.25  # pose period (0.05 s), the speed estimate's lag and delivery jitter
+    max_gap_s: float = 0.3  # poses further apart than this give no speed
+    gaps_s: list[float] = field(default_factory=list)  # those gaps (the robot loop's stalls)
+    resumed_at: float = -math.inf  # the first pose after the last stall
     valid_until: float = -math.inf  # after this the robot should be braking
     _last_pose: tuple[float, float, float] | None = None
     speed_mps: float = 0.0
@@ -110,14 +114,23 @@ class StaleWatch:
         """A pose (robot clock ``stamp``) seen at ``t``; a violation if it still moves too late."""
         last = self._last_pose
         if last is None or stamp - last[0] >= 0.04:
-            if last is not None:
+            if last is not None and stamp - last[0] > self.max_gap_s:
+                # the robot's own loop published nothing for a while (it stalled): the move
+                # between the two poses may have come at any time in the gap, so no speed
+                self.speed_mps = 0.0
+                self.gaps_s.append(stamp - last[0])
+                # the simulated robot cannot brake while its loop does not run: it gets its
+                # braking time again from here (the stall itself is counted in gaps_s)
+                self.resumed_at = stamp
+            elif last is not None:
                 self.speed_mps = math.hypot(x - last[1], y - last[2]) / (stamp - last[0])
             self._last_pose = (stamp, x, y)
         elif stamp < last[0]:
             self._last_pose = (stamp, x, y)
-        late = t - (self.valid_until + self.brake_s + self.grace_s)
+        # judged on the robot's own stamp: a pose delivered late shows where the robot was then
+        late = stamp - (max(self.valid_until, self.resumed_at) + self.brake_s + self.grace_s)
         if late > 0 and self.speed_mps > self.stop_speed_mps and self.valid_until > -math.inf:
-            return [Violation("moving_without_plan", t, f"{rid} moves at {self.speed_mps:.3f} m/s "
+            return [Violation("moving_without_plan", stamp, f"{rid} moves at {self.speed_mps:.3f} m/s "
                                                         f"{late:.2f} s after it should have stopped")]
         return []
 
@@ -214,7 +227,7 @@ def accounting(t: float, status: dict) -> list[Violation]:
     return []
 
 
-def leaks(t: float, name: str, series: list[tuple[float, int, float]], warmup_s: float,
+def leaks(t: float, name: str, series: Sequence[tuple[float, int, float]], warmup_s: float,
           max_fd_growth: int, max_rss_growth_mb: float) -> list[Violation]:
     """One process's ``(t, open fds, RSS MB)`` samples: growth from the first sample after
     ``warmup_s`` to the last beyond the bounds is a leak (a short-lived process is not judged)."""
