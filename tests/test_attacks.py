@@ -165,7 +165,8 @@ async def test_attack4_a_bad_robot_id_is_refused_and_a_dead_nav_task_is_restarte
     robot = network.bus()
     robot.put(KEYS.robot_pose("r1"), Pose(x=0.375, y=0.375, stamp=time.time()).to_bytes(), command=True)
     robot.put(KEYS.robot_goal("r1"), Goal(x=0.625, y=0.625).to_bytes(), command=True)
-    await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=5.0, what="a plan after the crash")
+    # generous: on a cold numba cache the first plan of a process compiles D* Lite (~20 s)
+    await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=60.0, what="a plan after the crash")
     st = await ccd.status()
     assert st.task_restarts == {"nav": 1} and st.messages_refused == {"goal:bad_robot_id": 1}
     await ccd.stop()
@@ -224,6 +225,8 @@ async def test_attack9_stamps_far_ahead_or_long_gone_are_refused(network, offset
 async def test_attack9_poses_stamped_in_the_future_and_malformed_json_are_counted(network):
     ccd = Ccd(network)
     await ccd.start(rounds=1)
+    # an announcement that beat its node's token was refused once, then kept and applied: timing
+    refused_before = dict((await ccd.status()).messages_refused)
     robot = network.bus()
     robot.put(KEYS.robot_pose("r9"), Pose(x=0.5, y=0.5, stamp=time.time() + 10).to_bytes(), command=True)
     robot.put(KEYS.robot_pose("r9"), b"{not json", command=True)
@@ -233,7 +236,9 @@ async def test_attack9_poses_stamped_in_the_future_and_malformed_json_are_counte
     await wait_for(lambda: sum(ccd.maps.guard.malformed.values()) == 3, what="malformed counted")
     st = await ccd.status()
     assert st.messages_malformed == {"pose": 1, "goal": 1, "sensors": 1}
-    assert st.messages_refused == {"pose:bad_stamp": 1} and st.robots == []
+    new_refusals = {k: v - refused_before.get(k, 0) for k, v in st.messages_refused.items()
+                    if v != refused_before.get(k, 0)}
+    assert new_refusals == {"pose:bad_stamp": 1} and st.robots == []
     await ccd.stop()
 
 
@@ -249,7 +254,7 @@ async def test_attack7_a_goal_for_another_robot_is_obeyed_and_nothing_breaks(net
     robot = network.bus()
     robot.put(KEYS.robot_pose("r1"), Pose(x=0.125, y=0.125, stamp=time.time()).to_bytes(), command=True)
     ccd.attacker.put(KEYS.robot_goal("r1"), Goal(x=0.875, y=0.125).to_bytes(), command=True)
-    await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=5.0, what="a plan")
+    await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=60.0, what="a plan")
     assert tuple(next(p for p in plans if p.waypoints).waypoints[-1]) == (0.875, 0.125)
     await ccd.stop()
 
@@ -288,7 +293,7 @@ async def test_attack1_one_forged_plan_cannot_disable_a_robot(network, epoch):
     ccd = Ccd(network, robot={"stale_plan_s": 0.5})
     await ccd.start()
     drive = Drive(ccd.cfg, network, (0.375, 0.375), Goal(x=0.625, y=0.875))
-    await wait_for(lambda: drive.client.follower.plan_id is not None, timeout_s=5.0, what="a first plan")
+    await wait_for(lambda: drive.client.follower.plan_id is not None, timeout_s=60.0, what="a first plan")
     forged_epoch = ccd.maps.ccd_epoch if epoch == "real" else epoch
     ccd.attacker.put(KEYS.robot_path("r1"), hijack(2**53, forged_epoch), command=True)
     await wait_for(lambda: drive.result is not None or not drive.thread.is_alive(), timeout_s=15.0,
@@ -307,7 +312,7 @@ async def test_attack1_a_restarted_ccd_is_a_new_epoch_the_robot_follows(network)
     ccd = Ccd(network, robot={"stale_plan_s": 0.5})
     await ccd.start()
     drive = Drive(ccd.cfg, network, (0.375, 0.125), Goal(x=0.625, y=0.875))
-    await wait_for(lambda: drive.client.follower.plan_id is not None, timeout_s=5.0, what="a first plan")
+    await wait_for(lambda: drive.client.follower.plan_id is not None, timeout_s=60.0, what="a first plan")
     first_epoch = ccd.maps.ccd_epoch
     await ccd.stop()
     ccd.maps.bus.close()  # the CCD process is gone: its token with it

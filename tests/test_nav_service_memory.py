@@ -48,7 +48,7 @@ async def test_a_pose_and_a_goal_give_a_plan_to_the_goal(ccd):
     maps, nav, robot, plans = ccd
     robot.put(KEYS.robot_pose("r1"), Pose(x=0.125, y=0.125, stamp=time.time()).to_bytes(), command=True)
     robot.put(KEYS.robot_goal("r1"), Goal(x=0.875, y=0.875).to_bytes(), command=True)
-    await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=5.0, what="a plan")
+    await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=60.0, what="a plan")
     plan = next(p for p in plans if p.waypoints)
     assert plan.reason == "new_goal" and plan.cost > 0
     assert np.hypot(plan.waypoints[-1][0] - 0.875, plan.waypoints[-1][1] - 0.875) < 0.05
@@ -60,7 +60,7 @@ async def test_a_goal_off_the_map_is_refused_with_an_empty_plan(ccd):
     maps, nav, robot, plans = ccd
     robot.put(KEYS.robot_pose("r1"), Pose(x=0.125, y=0.125, stamp=time.time()).to_bytes(), command=True)
     robot.put(KEYS.robot_goal("r1"), Goal(x=5.0, y=5.0).to_bytes(), command=True)
-    await wait_for(lambda: plans, timeout_s=5.0, what="an answer")
+    await wait_for(lambda: plans, timeout_s=60.0, what="an answer")
     assert plans[0].reason == "no_path" and plans[0].waypoints == []
 
 

@@ -83,6 +83,7 @@ def make_node(cfg, network, node_id="node0", share=None) -> SensorNode:
     share = node_share(len(scenario_sensors(cfg)), 1, 0) if share is None else share
     node = SensorNode(cfg, node_id, share, network.bus(), epoch=time.time())
     node.start()
+    network.settle()  # what is already on the network (a CCD's token) reaches the node first
     return node
 
 

@@ -13,7 +13,6 @@ import asyncio
 import time
 
 import numpy as np
-import pytest
 
 from ccd_server.service.map_service import MapService
 from ccd_server.service.nav_service import NavService
@@ -80,7 +79,7 @@ async def test_the_plan_comes_back_when_a_node_refills_the_wiped_map():
         await wait_for(lambda: ccd.maps.status().sensors_alive == 64, what="placements accepted")
         await feed(node, network, 10)
         robot.put(KEYS.robot_goal("r1"), GOAL.to_bytes(), command=True)
-        await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=5, what="the first plan")
+        await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=60, what="the first plan")
         node.bus.close()  # the only node dies: nothing is safe any more
         await wait_for(lambda: plans[-1].reason == PlanReason.NO_PATH, timeout_s=5, what="no_path")
         n_no_path = len(plans)

@@ -41,6 +41,7 @@ import io  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ccd_server.planning.navigation import Navigator  # noqa: E402
+from conftest import wait_for_sync  # noqa: E402
 from wsn_common.config import load_config  # noqa: E402
 from wsn_common.geometry import Grid  # noqa: E402
 from wsn_common.io.endpoints import free_endpoint  # noqa: E402
@@ -88,16 +89,6 @@ def status(session: zenoh.Session) -> dict | None:
         if reply.ok is not None:
             return json.loads(reply.ok.payload.to_bytes())
     return None
-
-
-def wait(pred, timeout_s: float, what: str, interval_s: float = 0.05):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = pred()
-        if value:
-            return value
-        time.sleep(interval_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 @dataclass
@@ -181,14 +172,14 @@ class Deployment:
         return bool(st and st["sensors_alive"] == N_SENSORS and st["nodes_alive"] == 2)
 
     def wait_full(self, timeout_s: float) -> float:
-        wait(self.full, timeout_s, "every sensor alive in ccd/status", interval_s=0.02)
+        wait_for_sync(self.full, timeout_s, what="every sensor alive in ccd/status", interval_s=0.02)
         return time.monotonic()
 
     def wait_driving(self) -> None:
         """Until the robot has had a plan with waypoints for a while (it is moving)."""
-        t_plan = wait(lambda: next((t for t, m in self.plans.after(0) if m.waypoints), None), 60.0,
-                      "a first plan")
-        wait(lambda: time.monotonic() > t_plan + 1.0, 5.0, "a second of driving")
+        t_plan = wait_for_sync(lambda: next((t for t, m in self.plans.after(0) if m.waypoints), None), 60.0,
+                               what="a first plan")
+        wait_for_sync(lambda: time.monotonic() > t_plan + 1.0, 5.0, what="a second of driving")
 
     def robot_result(self, timeout_s: float = 60.0) -> dict:
         rc = self.procs["robot"].wait(timeout_s)
@@ -234,7 +225,7 @@ def ccd_restart(tmp: Path) -> dict:
             return next((t for t, m in d.plans.after(t_kill) if m.ccd_epoch != old_epoch and m.waypoints), None)
 
         try:
-            t_plan = wait(new_plan, 5.0, "a plan of the restarted CCD")
+            t_plan = wait_for_sync(new_plan, 5.0, what="a plan of the restarted CCD")
         except AssertionError:  # sticky, or boxed in by the map itself (as in ccd_pause)
             boxed = not d.path_exists()
             return {"kill_to_full_s": t_full - t_kill, "kill_to_plan_s": None, "full_to_plan_s": None,
@@ -267,7 +258,7 @@ def ccd_pause(tmp: Path, pause_s: float = 3.0) -> dict:
 
         t_full = d.wait_full(30.0)
         try:
-            t_plan = wait(plan_again, 5.0, "a plan after SIGCONT")
+            t_plan = wait_for_sync(plan_again, 5.0, what="a plan after SIGCONT")
         except AssertionError:
             # on no_path with a full map: sticky (a path exists in the CCD's own map), or boxed
             # in by the map itself (docs/PROTOCOL.md §7, "Recovery", limitation)
@@ -293,7 +284,7 @@ def node_kill(tmp: Path) -> dict:
         assert len(children) == 2, children
         os.kill(int(children[0]), signal.SIGKILL)  # a child of our own child
         t_kill = time.monotonic()
-        wait(lambda: not d.full(), 10.0, "the killed node's sensors gone", interval_s=0.02)
+        wait_for_sync(lambda: not d.full(), 10.0, what="the killed node's sensors gone", interval_s=0.02)
         t_gone = time.monotonic()
         t_back = d.wait_full(30.0)
         now = subprocess.run(["pgrep", "-P", str(nodes.pid)], capture_output=True, text=True).stdout.split()
