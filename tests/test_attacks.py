@@ -56,7 +56,15 @@ class Ccd:
         await self.nav.start()
         self.node.start()
         await wait_for(lambda: self.maps.status().sensors_alive == 64, what="placements accepted")
+        # the played node's announcement may beat its token (refused once, kept, then applied):
+        # the attacks are judged by the refusals that come after this
+        self.refused_at_start = dict(self.maps.guard.refused)
         self.feed(rounds, echo_m)
+
+    def new_refusals(self, st: CcdStatus) -> dict[str, int]:
+        """``messages_refused`` of ``st`` minus what start-up already counted."""
+        base = self.refused_at_start
+        return {k: v - base.get(k, 0) for k, v in st.messages_refused.items() if v != base.get(k, 0)}
 
     def feed(self, rounds: int, echo_m: float | None) -> None:
         before = self.maps.status().readings_received
@@ -129,10 +137,11 @@ async def test_attack3_announcements_need_the_token_and_cannot_empty_a_node(netw
     ccd.attacker.put(KEYS.sensors("evil"), evil.to_bytes())  # no token
     ccd.attacker.put(KEYS.sensors("node1"), evil.to_bytes())  # under another node's key
     network.settle()
-    await wait_for(lambda: sum(ccd.maps.guard.refused.values()) == 3, what="three refusals")
+    at_start = sum(ccd.refused_at_start.values())
+    await wait_for(lambda: sum(ccd.maps.guard.refused.values()) == at_start + 3, what="three refusals")
     st = await ccd.status()
     assert st.sensors_alive == 64 and st.nodes_alive == 1
-    assert st.messages_refused == {"sensors:empty": 1, "sensors:no_token": 1, "sensors:key_mismatch": 1}
+    assert ccd.new_refusals(st) == {"sensors:empty": 1, "sensors:no_token": 1, "sensors:key_mismatch": 1}
     # the node dies (its token goes): its sensors are free at once for its restart
     ccd.node.bus.close()
     network.settle()
@@ -168,7 +177,7 @@ async def test_attack4_a_bad_robot_id_is_refused_and_a_dead_nav_task_is_restarte
     # generous: on a cold numba cache the first plan of a process compiles D* Lite (~20 s)
     await wait_for(lambda: any(p.waypoints for p in plans), timeout_s=60.0, what="a plan after the crash")
     st = await ccd.status()
-    assert st.task_restarts == {"nav": 1} and st.messages_refused == {"goal:bad_robot_id": 1}
+    assert st.task_restarts == {"nav": 1} and ccd.new_refusals(st) == {"goal:bad_robot_id": 1}
     await ccd.stop()
 
 
@@ -225,8 +234,6 @@ async def test_attack9_stamps_far_ahead_or_long_gone_are_refused(network, offset
 async def test_attack9_poses_stamped_in_the_future_and_malformed_json_are_counted(network):
     ccd = Ccd(network)
     await ccd.start(rounds=1)
-    # an announcement that beat its node's token was refused once, then kept and applied: timing
-    refused_before = dict((await ccd.status()).messages_refused)
     robot = network.bus()
     robot.put(KEYS.robot_pose("r9"), Pose(x=0.5, y=0.5, stamp=time.time() + 10).to_bytes(), command=True)
     robot.put(KEYS.robot_pose("r9"), b"{not json", command=True)
@@ -236,9 +243,7 @@ async def test_attack9_poses_stamped_in_the_future_and_malformed_json_are_counte
     await wait_for(lambda: sum(ccd.maps.guard.malformed.values()) == 3, what="malformed counted")
     st = await ccd.status()
     assert st.messages_malformed == {"pose": 1, "goal": 1, "sensors": 1}
-    new_refusals = {k: v - refused_before.get(k, 0) for k, v in st.messages_refused.items()
-                    if v != refused_before.get(k, 0)}
-    assert new_refusals == {"pose:bad_stamp": 1} and st.robots == []
+    assert ccd.new_refusals(st) == {"pose:bad_stamp": 1} and st.robots == []
     await ccd.stop()
 
 
