@@ -59,6 +59,36 @@ def test_kernel_equals_reference(union, lam):
     assert fast.memberships()[1].max() > 0.2  # the comparison saw real evidence
 
 
+@pytest.mark.parametrize("union,lam", UNIONS)
+def test_free_up_to_readings_equal_reference_and_give_no_occupied_evidence(union, lam):
+    """-r (a robot-explained echo, ``map_core``): the E of an echo at r, no O; -0.0 gives nothing."""
+    rng = np.random.default_rng(11)
+    agg = dict(window_readings=6, window_s=1.0, drop_on_jump_m=0.08)
+    fast, ref = make(union, lam, **agg), make(union, lam, ReferenceFuzzyMap, **agg)
+    idx, r, t = stream(rng, 600)
+    free = rng.random(r.size) < 0.5
+    r = np.where(free & ~np.isnan(r), -r, r)
+    r[rng.random(r.size) < 0.02] = -0.0
+    for a in range(0, idx.size, 150):
+        sl = slice(a, a + 150)
+        assert fast.apply(idx[sl], r[sl], t[sl]) == ref.apply(idx[sl], r[sl], t[sl])
+        assert_same(fast, ref, atol=1e-9)
+    assert fast.forget(np.arange(len(SENSORS))) == ref.forget(np.arange(len(SENSORS)))
+    assert_same(fast, ref, atol=1e-9)
+    # one sensor: -r gives exactly the empty evidence of an echo at r and none occupied
+    echo, free_only = make(union, lam), make(union, lam)
+    echo.apply([9], [0.2], [0.0])
+    free_only.apply([9], [-0.2], [0.0])
+    (e1, o1), (e2, o2) = echo.memberships(), free_only.memberships()
+    np.testing.assert_array_equal(e1, e2)
+    assert o1.max() > 0.1 and o2.max() == 0.0
+    assert free_only.latest([9, 10]).tolist()[0] == -0.2 and np.isnan(free_only.latest([10]))[0]
+    touching = make(union, lam)
+    touching.apply([9], [-0.0], [0.0])
+    assert touching.window_fill([9])[0] == 1 and not touching.memberships()[0].any()
+    assert not touching.memberships()[1].any()
+
+
 @pytest.mark.parametrize("n", [12, 1024])  # 1024 = the largest window: no fixed-point overflow
 def test_one_sensor_n_equal_readings_follow_dombi_closed_form(n):
     # a single sensor in the middle of the area, facing +x (right)

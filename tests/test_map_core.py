@@ -237,3 +237,87 @@ def test_without_baselines_the_baseline_arrays_are_zero():
     arrays = c.arrays()
     assert np.all(arrays["logodds"] == 0) and np.all(arrays["occupancy"] == 0)
     assert arrays["E"].max() > 0
+
+
+# ---- a robot is never boxed in by evidence of its own echoes (issue 12) ----------------------------------
+
+
+def safe_share_near_robot(core: MapCore, inner_m: float = 0.05, outer_m: float = 0.13) -> float:
+    """Share of the points between ``inner_m`` and ``outer_m`` beyond the robot's surface that
+    are safe (S >= planner.safe_threshold): the ring a standing robot must be able to leave by."""
+    ring = (disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + outer_m)
+            & ~disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + inner_m))
+    S = core.map.sets().S
+    return float((S[ring] >= CFG.planner.safe_threshold).mean())
+
+
+RECOVERY_ROUNDS = 10  # the windows refill in this many rounds (k_e = 0.15 a reading)
+
+
+def free_world_reference() -> float:
+    """The same share where the CCD knew the robot before it ever saw it (what must be reached)."""
+    ref = MapCore(CFG)
+    half = len(ref.sensors) // 2
+    ref.on_announcement(announcement(ref, "n0", range(half)))
+    ref.on_announcement(announcement(ref, "n1", range(half, 2 * half)))
+    ref.set_robot_discs(np.array([ROBOT]))
+    feed_rounds(ref, robot_ranges(ref), RECOVERY_ROUNDS)
+    return safe_share_near_robot(ref)
+
+
+def test_echoes_applied_before_the_robot_was_known_are_dropped_once_it_is(core):
+    """A new CCD (or a forgotten robot): the robot's echoes entered as obstacles, then its pose
+    arrives while it stands still. Holding that evidence would box it in for good."""
+    r = robot_ranges(core)
+    feed_rounds(core, r, RECOVERY_ROUNDS)  # the robot is unknown: its echoes are an obstacle
+    _E, O = core.map.memberships()
+    assert O[disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + CFG.sensor_model.delta_r_m)].max() > 0.1
+    core.set_robot_discs(np.array([ROBOT]))
+    feed_rounds(core, r, RECOVERY_ROUNDS, seq0=RECOVERY_ROUNDS, t0=3.0)
+    _E, O = core.map.memberships()
+    assert O[disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + CFG.sensor_model.delta_r_m)].max() == 0.0
+    reference = free_world_reference()
+    assert reference >= 0.4  # the rest is the echo band and the cone edges
+    assert safe_share_near_robot(core) >= reference - 1e-9
+    c = core.counters
+    assert c.filtered == RECOVERY_ROUNDS * int(np.isfinite(r).sum())
+    assert_accounting(core)
+
+
+def test_a_resynced_sensor_in_front_of_a_standing_robot_sees_free_space_again(core):
+    """Its node re-accepted, a sensor's evidence is forgotten while the robot stands in its cone:
+    the explained readings must refill the space in front of the robot, not leave it unknown."""
+    core.set_robot_discs(np.array([ROBOT]))
+    r = robot_ranges(core)
+    feed_rounds(core, np.full(len(r), np.nan), RECOVERY_ROUNDS)
+    feed_rounds(core, r, 2, seq0=RECOVERY_ROUNDS, t0=3.0)
+    assert safe_share_near_robot(core) >= free_world_reference() - 1e-9  # held: seen past it
+    half = len(core.sensors) // 2
+    core.on_node_dead("n0")
+    core.on_node_dead("n1")
+    core.on_announcement(announcement(core, "n0", range(half)))
+    core.on_announcement(announcement(core, "n1", range(half, 2 * half)))
+    assert safe_share_near_robot(core) == 0.0  # nothing is seen: nothing is safe
+    feed_rounds(core, r, RECOVERY_ROUNDS, seq0=0, t0=4.0)
+    assert safe_share_near_robot(core) >= free_world_reference() - 1e-9
+    # the blinded sensors' windows hold only free space up to the robot: no occupied arc
+    blind = np.isfinite(r)
+    assert np.all(core.map.window_fill()[blind] == RECOVERY_ROUNDS)
+    _E, O = core.map.memberships()
+    assert O[disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + CFG.sensor_model.delta_r_m)].max() == 0.0
+    assert_accounting(core)
+
+
+def test_an_obstacle_in_front_of_a_known_robot_is_still_an_obstacle(core):
+    """An echo nearer than the robot by more than the margin is no robot's: applied as it is."""
+    core.set_robot_discs(np.array([ROBOT]))
+    r = robot_ranges(core)
+    near = np.where(np.isfinite(r), r - 3 * CFG.ccd.robot_echo_margin_m, np.nan)
+    feed_rounds(core, r, 2)
+    feed_rounds(core, near, 2, seq0=2, t0=1.2)
+    assert core.counters.filtered == 2 * int(np.isfinite(r).sum())
+    _E, O = core.map.memberships()
+    ring = (disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + 0.13)
+            & ~disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + 0.05))
+    assert O[ring].max() > 0.1
+    assert safe_share_near_robot(core) == 0.0

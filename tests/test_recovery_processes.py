@@ -297,8 +297,7 @@ def node_kill(tmp: Path) -> dict:
 def test_a_restarted_ccd_plans_for_the_robot_within_2_s_of_a_full_map_and_it_arrives(tmp_path):
     r = ccd_restart(tmp_path)
     assert not r["sticky"], "no plan with a full map that has a path:\n" + r["log"]
-    if r["boxed_by_map"]:
-        pytest.xfail("the robot is boxed in by its own echo shadow in the new map (map side, docs/PROTOCOL.md §7)")
+    assert not r["boxed_by_map"], "boxed in by its own echoes in the new CCD's map:\n" + r["log"]
     assert r["arrived"], r["log"]
     assert r["full_to_plan_s"] <= 2.0, r
 
@@ -306,8 +305,7 @@ def test_a_restarted_ccd_plans_for_the_robot_within_2_s_of_a_full_map_and_it_arr
 def test_a_paused_ccd_gives_the_robot_a_plan_again_and_it_arrives(tmp_path):
     r = ccd_pause(tmp_path)
     assert not r["sticky"], "no_path with a full map that has a path:\n" + r["log"]
-    if r["boxed_by_map"]:
-        pytest.xfail("the robot is boxed in by its own held echo evidence (map side, docs/PROTOCOL.md §7)")
+    assert not r["boxed_by_map"], "boxed in by its own held echo evidence in the CCD's map:\n" + r["log"]
     assert r["arrived"], r["log"]
     assert r["cont_to_plan_s"] <= 5.0, r
 

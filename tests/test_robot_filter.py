@@ -7,7 +7,7 @@ import pytest
 
 from wsn_common.config import AreaConfig, SensorLayoutConfig, SensorModelConfig, SensorPlacement
 from wsn_common.geometry import Grid, build_sensor_array
-from ccd_server.mapping.robot_filter import robot_explained
+from ccd_server.mapping.robot_filter import robot_echo_range, robot_explained
 
 GRID = Grid.from_config(AreaConfig(width_m=1.0, height_m=1.0))
 MODEL = SensorModelConfig()  # 90 deg cone, 0.3 m range
@@ -73,3 +73,14 @@ def test_no_robots_or_no_readings():
 
 def test_tiny_margin_needs_a_near_exact_match():
     assert explained([0.10, 0.101], margin=1e-9) == [True, False]
+
+
+def test_the_echo_range_is_the_robot_s_expected_range_or_nan():
+    """What map_core checks a sensor's held evidence against (near surface, metres)."""
+    r = robot_echo_range(SENSORS, np.zeros(3, dtype=np.int64), np.array([0.11, 0.2, np.nan]), ROBOT, MARGIN)
+    assert r[0] == pytest.approx(0.10, abs=1e-9)
+    assert np.isnan(r[1]) and np.isnan(r[2])
+    # two discs explain one echo: the nearer expected range counts
+    two = np.array([[0.65, 0.5, 0.05], [0.66, 0.5, 0.05]])
+    r2 = robot_echo_range(SENSORS, np.zeros(1, dtype=np.int64), np.array([0.105]), two, MARGIN)
+    assert r2[0] == pytest.approx(0.10, abs=1e-9)

@@ -34,9 +34,10 @@ points in front of the echo band add a precomputed ``phi(k_E * weight)``. The ke
 compiled with numba; ``ReferenceFuzzyMap`` is the same map written per reading in float numpy,
 the yardstick the kernel is tested and benchmarked against.
 
-A range is NaN for "no echo" (free up to the maximum range, no occupied evidence). Readings
-a known robot explains never reach the map (``map_core`` holds the sensor's window instead,
-``hold``).
+A range is NaN for "no echo" (free up to the maximum range, no occupied evidence), and a
+negative range ``-r`` means "free up to r, no occupied evidence": an echo a known robot's body
+explains (``map_core`` applies it so, or holds the sensor's window instead, ``hold``). Both
+cost the kernel one branch in ``_decode`` per reading, none per point.
 Stamps of one sensor are assumed non-decreasing: a reading that arrives out of order leaves by
 age only once it has become the sensor's oldest.
 """
@@ -91,9 +92,11 @@ def _fixed(x, scale):
 
 @njit(cache=True)
 def _decode(r, max_range):
-    """A stored range as (distance, gives occupied evidence): NaN = no echo."""
+    """A stored range as (distance, gives occupied evidence): NaN = no echo, -r = free up to r."""
     if math.isnan(r):
         return max_range, False
+    if math.copysign(1.0, r) < 0.0:  # -0.0 too: a sensor touching the robot sees nothing free
+        return -r, False
     return r, True
 
 
@@ -463,7 +466,7 @@ class FuzzyMap(_WindowedMapViews):
         Parameters
         ----------
         sensor_index : (k,) int, positions into the SensorArray (not wire ids).
-        ranges : (k,) float, metres; NaN = no echo.
+        ranges : (k,) float, metres; NaN = no echo, -r = free up to r with no occupied arc.
         stamps : (k,) float, seconds.
 
         Returns
@@ -503,6 +506,14 @@ class FuzzyMap(_WindowedMapViews):
         t = np.broadcast_to(np.asarray(stamps, dtype=np.float64), idx.shape)
         if idx.size:
             self._ring_t[idx, :] = np.maximum(self._ring_t[idx, :], t[:, None])
+
+    def latest(self, sensor_index) -> np.ndarray:
+        """The newest windowed range of some sensors (float64; NaN also for an empty window,
+        tell the two apart with ``window_fill``): what a robot-explained reading is checked
+        against to decide whether that evidence may be held (``map_core``)."""
+        idx = _check_index(len(self.sensors), sensor_index)
+        last = (self._head[idx] + self._fill[idx] - 1) % self._ring_r.shape[1]
+        return np.where(self._fill[idx] > 0, self._ring_r[idx, last], np.nan)
 
     def forget(self, sensor_index) -> DirtyRegion:
         """Drop all evidence of some sensors (int positions): their area returns to indeterminate."""
@@ -581,8 +592,9 @@ class ReferenceFuzzyMap(_WindowedMapViews):
     def _reading(self, s: int, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.cones
         sl = c.sensor_slice(s)
-        e, o = reading_memberships(c.rho[sl], c.theta_off[sl], r, self.model,
-                                   max_range_m=float(c.max_range_m[s]),
+        free = not math.isnan(r) and math.copysign(1.0, r) < 0.0  # -r, -0.0: free up to r, no O
+        e, o = reading_memberships(c.rho[sl], c.theta_off[sl], math.nan if free else r, self.model,
+                                   max_range_m=-r if free else float(c.max_range_m[s]),
                                    half_aperture_rad=float(c.half_aperture_rad[s]))
         return c.points[sl], e, o
 
@@ -600,7 +612,7 @@ class ReferenceFuzzyMap(_WindowedMapViews):
         # for no echo; O on the echo band [r - dr, r + dr)) and reset a point none supports to 0
         rho = c.rho[c.sensor_slice(s)]
         in_e = rho < (float(c.max_range_m[s]) if math.isnan(r) else abs(r))
-        in_o = (rho >= r - c.delta_r_m) & (rho < r + c.delta_r_m) if r >= 0 else np.zeros_like(in_e)
+        in_o = (rho >= r - c.delta_r_m) & (rho < r + c.delta_r_m) if math.copysign(1.0, r) > 0 else np.zeros_like(in_e)
         self._count[pts[in_e], 0] += int(sign)
         self._count[pts[in_o], 1] += int(sign)
         self.tE[pts] = np.maximum(self.tE[pts] + sign * to_transformed(e, agg.union, agg.dombi_lambda), 0.0)

@@ -6,8 +6,9 @@ map, the log-odds baseline and the robot-echo filter. The asyncio service shells
 what it returns; tests drive it directly with bytes.
 
 Accounting invariant (checked by tests): every reading of every batch that reaches
-``on_batches`` ends in exactly one of ``applied``, ``filtered`` (explained by a robot: not
-applied, the sensor's earlier evidence is held instead), ``rejected`` (with a reason) or
+``on_batches`` ends in exactly one of ``applied``, ``filtered`` (explained by a robot: its
+occupied arc is never applied; the sensor's earlier evidence is held when it saw past the robot,
+else the reading enters as free space up to the echo, ``_robot_readings``), ``rejected`` (with a reason) or
 ``dropped`` (a batch the CCD had to shed under overload, counted from its header). Readings missing by sequence gaps were
 never received; they are counted apart as ``lost``.
 """
@@ -33,7 +34,7 @@ from wsn_common.protocol import (PROTOCOL_VERSION, READING_DTYPE, READING_SIZE, 
                                  SensorAnnouncement, decode_readings, peek_reading_count)
 from wsn_common.regions import DirtyRegion
 from ccd_server.mapping.registry import AnnounceResult, SensorRegistry
-from ccd_server.mapping.robot_filter import robot_explained
+from ccd_server.mapping.robot_filter import robot_echo_range
 from wsn_common.tiling import Tile, bbox_meets
 
 log = logging.getLogger("ccd_server.map")
@@ -206,18 +207,53 @@ class MapCore:
         idx = np.concatenate(parts_i)
         rng = np.concatenate(parts_r)
         stp = np.concatenate(parts_t)
-        explained = robot_explained(self.sensors, idx, rng, self.robot_discs,
+        expected = robot_echo_range(self.sensors, idx, rng, self.robot_discs,
                                     self.cfg.ccd.robot_echo_margin_m)
+        explained = ~np.isnan(expected)
         n_explained = int(explained.sum())
         c.filtered += n_explained
         c.applied += idx.size - n_explained
-        if n_explained:  # the robot hides what is behind it: hold what the sensor knew before
-            self.map.hold(idx[explained], stp[explained])
+        dirty = DirtyRegion.none()
         keep = ~explained
-        dirty = self.map.apply(idx[keep], rng[keep], stp[keep])
+        if n_explained:
+            held, dirty = self._robot_readings(idx, rng, stp, expected, explained)
+            keep = ~held
+            rng = np.where(explained, -rng, rng)  # free up to the echo, no occupied arc
+        dirty = dirty.union(self.map.apply(idx[keep], rng[keep], stp[keep]))
         if self.logodds is not None:
-            self.logodds.apply(idx[keep], rng[keep])
+            real = ~explained
+            self.logodds.apply(idx[real], rng[real])
         return dirty
+
+    def _robot_readings(self, idx: np.ndarray, rng: np.ndarray, stp: np.ndarray,
+                        expected: np.ndarray, explained: np.ndarray) -> tuple[np.ndarray, DirtyRegion]:
+        """Which robot-explained readings hold their sensor's window; forget stale robot echoes.
+
+        A sensor whose newest windowed reading saw past the robot (no echo, or an echo beyond
+        the robot's expected range plus the margin) keeps that evidence, re-stamped: the robot
+        hides what is behind it, and it leaves no dark hole there. Any other explained reading
+        is applied as free space up to its echo with no occupied arc, what the sonar says about
+        the space in front of its first echo. Its sensor's older echoes go first: they are the
+        robot's own, applied before the CCD knew the robot (a new CCD before the robot's first
+        pose, a forgotten robot), or stale ones in front of it; held, they would box a standing
+        robot in for good. A window a re-sync emptied is refilled the same way, so the space
+        between the sensors and a standing robot becomes safe again. Returns the mask of held
+        readings and the region forgotten.
+        """
+        sub = np.flatnonzero(explained)
+        s = idx[sub]
+        fill = self.map.window_fill(s)
+        last = self.map.latest(s)
+        margin = self.cfg.ccd.robot_echo_margin_m
+        with np.errstate(invalid="ignore"):
+            sees_past = (fill > 0) & (np.isnan(last) | (last > expected[sub] + margin))
+            stale = (fill > 0) & ~sees_past & ~np.signbit(last)  # an echo, not free-up-to
+        held = np.zeros(idx.shape[0], dtype=bool)
+        held[sub[sees_past]] = True
+        if held.any():
+            self.map.hold(idx[held], stp[held])
+        gone = np.unique(s[stale])
+        return held, (self.map.forget(gone) if gone.size else DirtyRegion.none())
 
     def expire(self, now: float) -> DirtyRegion:
         return self.map.expire(now)

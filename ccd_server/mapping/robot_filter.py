@@ -5,9 +5,11 @@ reading as *robot-explained* when a known robot disc lies in that sensor's cone 
 matches the distance to the disc within a margin. A sonar reports only its nearest echo, so a
 robot in a cone blinds the sensor to everything beyond it (a robot in a cell's centre blinds
 all four corner sensors of the cell). Such a reading says nothing new about the static world:
-the CCD does not apply it and holds that sensor's earlier evidence instead (``FuzzyMap.hold``),
-so a robot leaves no dark hole around itself. Robots enter each other's plans as obstacles
-through their poses (see ``costmap``), so other robots remain obstacles.
+``map_core`` never applies its occupied arc: it holds that sensor's earlier evidence
+(``FuzzyMap.hold``) when that evidence saw past the robot, so a robot leaves no dark hole
+around itself, and otherwise applies the reading as free space up to the echo. Robots enter
+each other's plans as obstacles through their poses (see ``costmap``), so other robots remain
+obstacles.
 """
 
 from __future__ import annotations
@@ -26,7 +28,20 @@ def robot_explained(
     discs: np.ndarray,
     margin_m: float,
 ) -> np.ndarray:
-    """Boolean mask over the readings whose echo a robot disc explains.
+    """Boolean mask over the readings whose echo a robot disc explains (``robot_echo_range``)."""
+    return ~np.isnan(robot_echo_range(sensors, index, ranges, discs, margin_m))
+
+
+def robot_echo_range(
+    sensors: SensorArray,
+    index: np.ndarray,
+    ranges: np.ndarray,
+    discs: np.ndarray,
+    margin_m: float,
+) -> np.ndarray:
+    """Per reading, the range (metres) a robot disc alone would give the sensor, when that
+    explains the echo; NaN for a reading no disc explains. With several discs explaining one
+    echo, the nearest expected range counts.
 
     Parameters
     ----------
@@ -36,7 +51,7 @@ def robot_explained(
     discs : (m, 3) float64, robots as ``(x, y, radius)`` in metres.
     margin_m : float, how far the echo may be from the disc's expected range (noise, pose lag).
     """
-    explained = np.zeros(index.shape[0], dtype=bool)
+    explained = np.full(index.shape[0], np.nan)
     if discs.size == 0 or index.size == 0:
         return explained
     echo = ~np.isnan(ranges)
@@ -50,5 +65,5 @@ def robot_explained(
         expected = first_hit_circles(sensors.x_m[i], sensors.y_m[i], sensors.heading_rad[i],
                                      sensors.aperture_rad[i], sensors.max_range_m[i], cx, cy, r)
         hit = np.isfinite(expected) & (np.abs(ranges[near] - expected) <= margin_m)
-        explained[near[hit]] = True
+        explained[near[hit]] = np.fmin(explained[near[hit]], expected[hit])
     return explained
