@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from wsn_common.config import NetworkConfig
+from wsn_common.io.memory_bus import MemoryNetwork
 from wsn_common.io.endpoints import free_endpoint, free_port
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -52,6 +53,14 @@ def _the_test_run_writes_nothing_tracked():
 def endpoint() -> str:
     """A fresh loopback endpoint for one test's hub (the CCD listens, others connect)."""
     return free_endpoint()
+
+
+@pytest.fixture
+def network():
+    """An in-memory network for shell tests (closed after the test)."""
+    net = MemoryNetwork()
+    yield net
+    net.close()
 
 
 @pytest.fixture

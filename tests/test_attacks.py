@@ -88,13 +88,6 @@ class Ccd:
         await self.maps.stop()
 
 
-@pytest.fixture
-def network():
-    net = MemoryNetwork()
-    yield net
-    net.close()
-
-
 def path_listener(bus, robot_id: str = "r1") -> list[PathMsg]:
     plans: list[PathMsg] = []
     bus.subscribe(KEYS.robot_path(robot_id), lambda key, p: plans.append(PathMsg.from_bytes(p)))

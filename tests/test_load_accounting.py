@@ -20,7 +20,7 @@ from ccd_server.service.map_service import MapService
 from wsn_common.io.inbox import AsyncInbox
 from wsn_common.io.memory_bus import MemoryNetwork
 from wsn_common.io.zenoh_bus import Bus
-from wsn_common.protocol import CcdStatus, Keys, peek_reading_count
+from wsn_common.protocol import CcdStatus, peek_reading_count
 
 from conftest import wait_for
 from memory_ccd import PlayedNode

@@ -7,25 +7,16 @@ import io
 import time
 
 import numpy as np
-import pytest
 
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from ccd_server.service.map_service import MapService
 from wsn_common.geometry import Grid
-from wsn_common.io.memory_bus import MemoryNetwork
 from wsn_common.protocol import CcdStatus, Keys, MapUpdate, Tiling, decode_readings
 from wsn_common.regions import DirtyRegion
 
 from conftest import wait_for
 from memory_ccd import PlayedNode, query
 from test_map_service import small_cfg
-
-
-@pytest.fixture
-def network():
-    net = MemoryNetwork()
-    yield net
-    net.close()
 
 
 async def start(cfg, network) -> tuple[MapService, object]:

@@ -56,13 +56,6 @@ def cfg():
 
 
 @pytest.fixture
-def network():
-    net = MemoryNetwork()
-    yield net
-    net.close()
-
-
-@pytest.fixture
 def keys(cfg):
     return Keys(cfg.network.prefix)
 

@@ -18,7 +18,7 @@ from robot_client.follower import FollowerStatus, PlanFollower
 from wsn_common.protocol import Goal, PlanReason
 
 from conftest import wait_for_sync
-from test_robot_client import FakeCcd, cfg, keys, network, running  # noqa: F401 (fixtures)
+from test_robot_client import FakeCcd, cfg, keys, running  # noqa: F401 (fixtures)
 
 START = (0.125, 0.125)
 GOAL = Goal(x=0.875, y=0.125)

@@ -6,23 +6,14 @@ from __future__ import annotations
 import io
 
 import numpy as np
-import pytest
 
 from ccd_server.viewer.client import ViewerClient
 from wsn_common.config import config_from_dict
-from wsn_common.io.memory_bus import MemoryNetwork
 from wsn_common.protocol import (
     CcdStatus, Keys, MapUpdate, Pose, SensorAnnouncement, SensorInfo, WorldState,
 )
 
 K = Keys()
-
-
-@pytest.fixture
-def network():
-    net = MemoryNetwork()
-    yield net
-    net.close()
 
 
 def npz(version: int) -> bytes:
