@@ -3,11 +3,13 @@
 ::
 
     robot-client run --config FILE --robot-id ID --goal CELL|X,Y [--start CELL|X,Y]
-                     [--connect EP] [--local-only] [--duration S] [--trace FILE]
+                     [--radius-m R] [--connect EP] [--local-only] [--duration S] [--trace FILE]
 
-``--local-only`` is the paper's baseline: the robot ignores the CCD's global map and plans from
-its own short-range sensing (``robot.local_sensing_range_m``). With ``--secure DIR`` the robot
-uses the identity ``robot-{ID}`` of DIR.
+The robot joins the CCD's fleet with its footprint (``--radius-m``, default ``robot.radius_m``)
+and speed (``robot.max_speed_mps``) and leaves it however the run ends (arrival, the time
+limit, SIGINT or SIGTERM). ``--local-only`` is the paper's baseline: the robot ignores the
+CCD's global map and plans from its own short-range sensing (``robot.local_sensing_range_m``).
+With ``--secure DIR`` the robot uses the identity ``robot-{ID}`` of DIR.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ import threading
 import time
 from pathlib import Path
 
+from pydantic import ValidationError
+
 from wsn_common.io.cli import (
     add_command,
     add_common_options,
@@ -28,10 +32,11 @@ from wsn_common.io.cli import (
     run_cli,
     session_spec,
 )
+from wsn_common.config import ScenarioConfig
 from wsn_common.security import robot_identity
 from wsn_common.errors import ConfigError
 from wsn_common.geometry import Grid
-from wsn_common.protocol import Goal, ROBOT_ID_PATTERN
+from wsn_common.protocol import Goal, ROBOT_ID_PATTERN, RobotDescription
 
 log = logging.getLogger("robot_client")
 
@@ -54,12 +59,23 @@ def parse_place(text: str, grid: Grid, what: str) -> tuple[float, float, int | N
     return x, y, cell
 
 
+def with_radius(cfg: ScenarioConfig, radius_m: float | None) -> ScenarioConfig:
+    """The scenario with ``robot.radius_m`` = ``--radius-m`` (checked as a join would be)."""
+    if radius_m is None:
+        return cfg
+    try:
+        RobotDescription(radius_m=radius_m)
+    except ValidationError as err:
+        raise ConfigError(f"--radius-m {radius_m}: {err.errors()[0]['msg']}") from None
+    return cfg.model_copy(update={"robot": cfg.robot.model_copy(update={"radius_m": float(radius_m)})})
+
+
 def cmd_run(args) -> int:
     import re
 
     from robot_client.client import RobotClient
 
-    cfg = load_scenario(args)
+    cfg = with_radius(load_scenario(args), args.radius_m)
     if not re.match(ROBOT_ID_PATTERN, args.robot_id):
         raise ConfigError(f"--robot-id {args.robot_id!r} must match {ROBOT_ID_PATTERN}")
     grid = Grid.from_config(cfg.area)
@@ -78,13 +94,16 @@ def cmd_run(args) -> int:
     with spec.open(cfg.network) as bus:
         client = RobotClient(cfg, bus, args.robot_id, goal, (sx, sy), local_only=args.local_only,
                              epoch=args.epoch)
-        client.start()
-        log.info("%s: %s mode, from (%.3f, %.3f) to %s", args.robot_id,
-                 "local-only" if args.local_only else "global", sx, sy, goal_text)
-        result = client.run(stop, duration_s=args.duration, stop_on_arrival=not args.stay)
+        try:
+            client.start()
+            log.info("%s: %s mode, radius %.3f m, from (%.3f, %.3f) to %s", args.robot_id,
+                     "local-only" if args.local_only else "global", cfg.robot.radius_m, sx, sy, goal_text)
+            result = client.run(stop, duration_s=args.duration, stop_on_arrival=not args.stay)
+        finally:  # however the run ends, the fleet learns the robot is gone
+            client.leave(client.result.ended or "stopped")
         if args.trace:
             Path(args.trace).write_text(result.to_json(), encoding="utf-8")
-        time.sleep(0.1)
+        time.sleep(0.1)  # let the leave go out: closing the session discards what is queued
     print(f"{args.robot_id}: {'arrived' if result.arrived else result.status}, "
           f"{result.distance_m:.2f} m in {result.time_to_goal_s or 0:.2f} s, {len(result.plans)} plans")
     return 0 if result.arrived else 1
@@ -97,6 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--robot-id", required=True, help="the robot's id in the key space (wsn/robots/ID/...)")
     r.add_argument("--goal", default=None, help="cell ID or x,y metres (default robot.goal_cell)")
     r.add_argument("--start", default=None, help="cell ID or x,y metres (default robot.start_cell)")
+    r.add_argument("--radius-m", type=float, default=None,
+                   help="the robot's footprint radius it joins with, metres (default robot.radius_m)")
     r.add_argument("--local-only", action="store_true", help="ignore the CCD: plan from own sensing")
     r.add_argument("--duration", type=float, default=None, help="give up after this many seconds")
     r.add_argument("--stay", action="store_true", help="keep running after arriving")

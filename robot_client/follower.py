@@ -15,16 +15,23 @@ current plan, so one forged message with a huge id holds a robot for ``stale_pla
 The same id again is the CCD's periodic re-send: it changes nothing but counts as a sign of
 life. A plan stays *valid* until ``stale_plan_s`` after the last
 message of the current plan; past that the robot brakes (``stopped_stale``) until the next
-message of the current plan or a newer plan. An empty waypoint list (the CCD sends it with
-reason ``PlanReason.NO_PATH``, :mod:`wsn_common.protocol`) means stop (``stopped_no_path``).
+message of the current plan or a newer plan. These rules are ``PlanOrder``'s, shared with the
+robot API (``robot_client.api``), which hands a user's robot only the plans they let through.
+An empty waypoint list (the CCD sends it with reason ``PlanReason.NO_PATH``,
+:mod:`wsn_common.protocol`) means stop (``stopped_no_path``; ``cancelled`` for reason
+``PlanReason.CANCELLED``).
 
 *Where to go.* The follower heads straight for the next waypoint. It advances to the following
 one when within ``waypoint_tolerance_m`` of it, or when the robot has passed it (its projection
 on the segment leading to the waypoint lies beyond the waypoint). Within the tolerance of the
-final waypoint the goal is reached (``arrived``) and the command is zero. When a new plan
-arrives, the first command afterwards re-synchronises: the next waypoint is the end of the plan
-segment closest to the robot (or that segment's start when the closest point is the start),
-so the leading waypoints the robot has already passed are skipped, with no jump back.
+final waypoint the goal is reached (``arrived``) and the command is zero; the end of a plan that
+is not ``final`` (a ``wait`` or ``yield`` plan: a hold or retreat point) is ``holding`` instead,
+stopped until the next plan. When a new plan arrives, the first command afterwards
+re-synchronises: the next waypoint is the end of the plan segment closest to the robot (or that
+segment's start when the closest point is the start), so the leading waypoints the robot has
+already passed are skipped, with no jump back. A new plan that re-confirms the course (the CCD
+plans from the pose it last heard, so its first waypoint lies a little behind the robot) thus
+continues where the robot is, at the speed it has: nothing is reset but the waypoint list.
 
 *How fast.* For every waypoint ``k`` still ahead, the path distance ``D_k`` from the robot and
 a speed cap ``c_k`` at that waypoint bound the speed by
@@ -50,8 +57,10 @@ import numpy as np
 
 from wsn_common.config import RobotConfig
 from wsn_common.errors import MessageError
+from wsn_common.protocol import PlanReason
 
 from robot_client.kinematics import Odometer, RobotState, stopping_speed
+
 
 class FollowerStatus(StrEnum):
     """What the follower is doing (compares equal to the plain strings)."""
@@ -60,7 +69,57 @@ class FollowerStatus(StrEnum):
     FOLLOWING = "following"              # driving along a valid plan
     STOPPED_NO_PATH = "stopped_no_path"  # the CCD said there is no path
     STOPPED_STALE = "stopped_stale"      # no plan message for longer than stale_plan_s
-    ARRIVED = "arrived"                  # within tolerance of the plan's final waypoint
+    HOLDING = "holding"                  # at the end of a plan that is not final: wait for the next
+    CANCELLED = "cancelled"              # the goal was cancelled: stopped
+    ARRIVED = "arrived"                  # within tolerance of the final plan's last waypoint
+
+
+class PlanVerdict(StrEnum):
+    """What a plan message is to the current plan (``PlanOrder.judge``)."""
+
+    NEW = "new"    # it replaces the current plan
+    SAME = "same"  # the current plan again: a keep-alive
+    LATE = "late"  # an older plan of the current CCD: ignored
+
+
+class PlanOrder:
+    """Which plan message is the current one (docs/PROTOCOL.md §7), pure.
+
+    Plan ids compare only within one CCD epoch: a higher id is new, the same id a keep-alive,
+    a lower one late, unless the current plan is stale (nothing of it heard for
+    ``stale_plan_s``): then the lower id is what the CCD still sends, and it is new. A plan of
+    another epoch is new whatever its id. ``judge`` only looks; ``take`` and ``heard`` commit,
+    so a caller can check a message before it becomes current.
+    """
+
+    def __init__(self, stale_plan_s: float) -> None:
+        self.stale_plan_s = float(stale_plan_s)
+        self.plan_id: int | None = None
+        self.epoch: str | None = None
+        self.last_heard_s = -math.inf  # receive time of the last message of the current plan
+
+    def judge(self, plan_id: int, epoch: str | None, now: float) -> PlanVerdict:
+        plan_id = operator.index(plan_id)
+        same_stream = self.plan_id is not None and epoch == self.epoch
+        if same_stream and plan_id == self.plan_id:
+            return PlanVerdict.SAME
+        if same_stream and plan_id < self.plan_id and not self.is_stale(now):  # type: ignore[operator]
+            return PlanVerdict.LATE
+        return PlanVerdict.NEW
+
+    def take(self, plan_id: int, epoch: str | None, now: float) -> None:
+        """``plan_id`` of ``epoch`` is the current plan from ``now`` on."""
+        self.plan_id = operator.index(plan_id)
+        self.epoch = epoch
+        self.last_heard_s = float(now)
+
+    def heard(self, now: float) -> None:
+        """A keep-alive of the current plan at ``now``."""
+        self.last_heard_s = max(self.last_heard_s, float(now))
+
+    def is_stale(self, now: float) -> bool:
+        """A plan was taken and nothing of it has been heard for ``stale_plan_s``."""
+        return self.plan_id is not None and float(now) - self.last_heard_s > self.stale_plan_s
 
 
 def _clean_waypoints(waypoints) -> np.ndarray:
@@ -151,23 +210,22 @@ class PlanFollower:
 
     def __init__(self, config: RobotConfig) -> None:
         self._cfg = config
-        self._plan_id: int | None = None
-        self._epoch: str | None = None
+        self._order = PlanOrder(config.stale_plan_s)
         self._points = np.zeros((0, 2))
         self._caps = np.zeros(0)
         self._arc = np.zeros(0)          # path length from waypoint 0 to each waypoint, metres
         self._reason: str | None = None
-        self._last_msg_s = -math.inf     # receive time of the last message of the current plan
+        self._final = True
         self._next = 0
         self._needs_sync = False
-        self._arrived = False
+        self._arrived = False            # at the last waypoint (arrived, or holding when not final)
         self._last_command_s: float | None = None
         self._status = FollowerStatus.IDLE
         self.odometer = Odometer()
 
     # ---- input ---------------------------------------------------------------------------------
     def on_plan(self, plan_id: int, waypoints, reason: str, stamp_now: float,
-                ccd_epoch: str | None = None) -> bool:
+                ccd_epoch: str | None = None, final: bool = True) -> bool:
         """Take a plan message received at ``stamp_now`` (seconds).
 
         Parameters
@@ -178,11 +236,15 @@ class PlanFollower:
             ``[[x, y], ...]``, metres; empty means stop.
         reason : str
             Why the CCD sent it, a ``wsn_common.protocol.PlanReason`` value
-            (``PlanReason.NO_PATH`` comes with no waypoints); kept, never interpreted.
+            (``PlanReason.NO_PATH`` comes with no waypoints); kept, and read only to tell a
+            ``cancelled`` stop from a ``no_path`` one.
         stamp_now : float
             Receive time, seconds, the clock of :meth:`command`.
         ccd_epoch : str or None
             The sending CCD's epoch; plan ids compare only within one.
+        final : bool
+            False when the last waypoint is a hold or retreat point, not the goal: the robot
+            stops there (``holding``) instead of arriving.
 
         Returns
         -------
@@ -196,29 +258,33 @@ class PlanFollower:
         MessageError
             The waypoints are not a finite ``(n, 2)`` array (checked only for new plans).
         """
-        plan_id = operator.index(plan_id)
-        same_stream = self._plan_id is not None and ccd_epoch == self._epoch
-        if same_stream and plan_id == self._plan_id:
-            self._last_msg_s = max(self._last_msg_s, float(stamp_now))
+        verdict = self._order.judge(plan_id, ccd_epoch, stamp_now)
+        if verdict == PlanVerdict.SAME:
+            self._order.heard(stamp_now)
             return False
-        stale = float(stamp_now) - self._last_msg_s > self._cfg.stale_plan_s
-        if same_stream and plan_id < self._plan_id and not stale:  # type: ignore[operator]
+        if verdict == PlanVerdict.LATE:
             return False
         points = _clean_waypoints(waypoints)
-        self._plan_id = plan_id
-        self._epoch = ccd_epoch
+        self._order.take(plan_id, ccd_epoch, stamp_now)
         self._reason = reason
+        self._final = bool(final)
         self._points = points
         self._caps = corner_speed_caps(points, self._cfg)
         seg = np.linalg.norm(np.diff(points, axis=0), axis=1) if len(points) else np.zeros(0)
         self._arc = np.concatenate(([0.0], np.cumsum(seg))) if len(points) else np.zeros(0)
-        self._last_msg_s = float(stamp_now)
         self._next = 0
         self._needs_sync = len(points) > 0
         self._arrived = False
-        self._status = (FollowerStatus.STOPPED_NO_PATH if len(points) == 0
-                        else FollowerStatus.FOLLOWING)
+        self._status = self._stopped_status() if len(points) == 0 else FollowerStatus.FOLLOWING
         return True
+
+    def _stopped_status(self) -> FollowerStatus:
+        """The status of a plan without waypoints."""
+        return FollowerStatus.CANCELLED if self._reason == PlanReason.CANCELLED else FollowerStatus.STOPPED_NO_PATH
+
+    def _end_status(self) -> FollowerStatus:
+        """The status at the last waypoint: the goal, or a point to hold at."""
+        return FollowerStatus.ARRIVED if self._final else FollowerStatus.HOLDING
 
     # ---- output --------------------------------------------------------------------------------
     def command(self, state: RobotState, now: float) -> tuple[float, float]:
@@ -231,16 +297,16 @@ class PlanFollower:
         tau = 0.0 if self._last_command_s is None else now - self._last_command_s
         tau = min(max(tau, 0.0), self._cfg.stale_plan_s)
         self._last_command_s = now
-        if self._plan_id is None:
+        if self._order.plan_id is None:
             self._status = FollowerStatus.IDLE
             return (0.0, 0.0)
         if len(self._points) == 0:
-            self._status = FollowerStatus.STOPPED_NO_PATH
+            self._status = self._stopped_status()
             return (0.0, 0.0)
         if self._arrived:
-            self._status = FollowerStatus.ARRIVED
+            self._status = self._end_status()
             return (0.0, 0.0)
-        if now - self._last_msg_s > self._cfg.stale_plan_s:
+        if self._order.is_stale(now):
             self._status = FollowerStatus.STOPPED_STALE
             return (0.0, 0.0)
         pos = np.array([state.x, state.y])
@@ -253,7 +319,7 @@ class PlanFollower:
         last = len(self._points) - 1
         if self._next == last and dist <= self._cfg.waypoint_tolerance_m:
             self._arrived = True
-            self._status = FollowerStatus.ARRIVED
+            self._status = self._end_status()
             return (0.0, 0.0)
         self._status = FollowerStatus.FOLLOWING
         if dist == 0.0:
@@ -291,17 +357,22 @@ class PlanFollower:
     def is_stale(self, now: float) -> bool:
         """Whether a plan was taken and nothing of it has been heard for ``stale_plan_s``
         (also a ``no_path`` plan or one already arrived at: the CCD keeps every plan alive)."""
-        return self._plan_id is not None and float(now) - self._last_msg_s > self._cfg.stale_plan_s
+        return self._order.is_stale(now)
 
     @property
     def plan_id(self) -> int | None:
         """Id of the current plan, None before the first one."""
-        return self._plan_id
+        return self._order.plan_id
 
     @property
     def ccd_epoch(self) -> str | None:
         """The epoch of the CCD the current plan came from."""
-        return self._epoch
+        return self._order.epoch
+
+    @property
+    def final(self) -> bool:
+        """Whether the current plan's last waypoint is the goal (else a point to hold at)."""
+        return self._final
 
     @property
     def reason(self) -> str | None:
@@ -324,4 +395,5 @@ class PlanFollower:
         return self.odometer.distance_m
 
 
-__all__ = ["FollowerStatus", "PlanFollower", "corner_speed_caps", "resume_index"]
+__all__ = ["FollowerStatus", "PlanFollower", "PlanOrder", "PlanVerdict", "corner_speed_caps",
+           "resume_index"]

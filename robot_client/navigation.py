@@ -25,19 +25,27 @@ from robot_client.kinematics import RobotState
 class NewPlan:
     """A plan message for the follower; recorded in the run when it replaces the current one.
 
-    ``waypoints`` is ``[[x, y], ...]`` in metres (empty with ``PlanReason.NO_PATH``);
-    ``ccd_epoch`` the sending CCD's epoch (None for a robot's own plans).
+    ``waypoints`` is ``[[x, y], ...]`` in metres (empty with ``PlanReason.NO_PATH`` or
+    ``CANCELLED``); ``ccd_epoch`` the sending CCD's epoch (None for a robot's own plans);
+    ``detail`` why there is no path; ``final`` False when the last waypoint is a point to hold
+    at, not the goal.
     """
 
     plan_id: int
     waypoints: Sequence[Sequence[float]]
     reason: PlanReason
     ccd_epoch: str | None = None
+    detail: str | None = None
+    final: bool = True
 
 
 @dataclass(frozen=True)
 class ConfirmPlan:
-    """The current plan is still good: refresh its validity (not recorded as a new plan)."""
+    """The current plan is still good: refresh its validity (not recorded as a new plan).
+
+    ``heard_s``: when the keep-alive was heard (None: now, as for a robot's own plans)."""
+
+    heard_s: float | None = None
 
 
 PlanUpdate = NewPlan | ConfirmPlan

@@ -4,8 +4,13 @@ The node is a thin I/O shell around the pure simulation (``world.World`` and
 ``sonar.SonarSimulator``) and the pure routing (``sensor_nodes.routing``): a fixed-rate loop
 advances the world to the scenario time, reads all hosted sensors in one vectorised call and
 publishes them as binary batches on the keys the CCD's tiling asks for. Transport callbacks
-(world commands, robot poses, tiling announcements) only queue a typed inbox item; the loop
-applies them, so the world and the routing are touched by one thread.
+(world commands, robot poses and lifecycle, the CCD's fleet, tiling announcements) only queue a
+typed inbox item; the loop applies them, so the world and the routing are touched by one thread.
+
+Robots are discs in the world, with the radius the CCD accepted for them (``ccd/fleet``), else
+the one they declared (join, goal), else the config's; they leave it on their ``leave``, when
+their liveliness token goes, or after ``ccd.robot_timeout_s`` without a pose
+(``sensor_nodes.robots.RobotBodies`` decides, the loop applies at its next tick).
 
 Order at start-up matters for late joiners: queryables first (the node's sensor announcement
 and world state), then the liveliness token, so a CCD that sees the token can always query.
@@ -28,8 +33,12 @@ from wsn_common.errors import WsnError
 from wsn_common.geometry import Grid, SensorArray, scenario_sensors
 from wsn_common.io.transport import Publisher, Transport
 from wsn_common.protocol import (
+    FleetState,
+    Goal,
     Keys,
     Pose,
+    RobotDescription,
+    RobotLeave,
     SensorAnnouncement,
     SensorInfo,
     Tiling,
@@ -49,12 +58,14 @@ from sensor_nodes.routing import (
     node_id_for,
     node_share,
 )
+from sensor_nodes.robots import BodyChange, Placed, Removed, RobotBodies
 from sensor_nodes.sonar import SonarSimulator
 
 log = logging.getLogger("sensor_nodes.node")
 
-__all__ = ["CcdTokenChanged", "NodeCounters", "RobotPoseReceived", "SensorNode", "TilingReceived",
-           "WorldCommandReceived", "node_id_for", "node_share"]
+__all__ = ["CcdTokenChanged", "FleetStateReceived", "NodeCounters", "RobotGoalReceived",
+           "RobotJoinReceived", "RobotLeaveReceived", "RobotPoseReceived", "RobotTokenChanged",
+           "SensorNode", "TilingReceived", "WorldCommandReceived", "node_id_for", "node_share"]
 
 
 # ---- inbox items (transport thread -> the node's loop), still undecoded -----------------------
@@ -88,7 +99,48 @@ class RobotPoseReceived:
     payload: bytes
 
 
-InboxItem = TilingReceived | CcdTokenChanged | WorldCommandReceived | RobotPoseReceived
+@dataclass(frozen=True)
+class RobotJoinReceived:
+    """A robot's ``protocol.RobotDescription`` (its join); ``key`` names the robot."""
+
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class RobotLeaveReceived:
+    """A robot's ``protocol.RobotLeave``; ``key`` names the robot."""
+
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class RobotGoalReceived:
+    """A robot's ``protocol.Goal``, read for its ``radius_m`` only; ``key`` names the robot."""
+
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class RobotTokenChanged:
+    """A robot's liveliness token (``{prefix}/robots/{id}/alive``) appeared or went away."""
+
+    key: str
+    alive: bool
+
+
+@dataclass(frozen=True)
+class FleetStateReceived:
+    """A ``protocol.FleetState`` (the CCD's accepted robots and their radii)."""
+
+    payload: bytes
+
+
+InboxItem = (TilingReceived | CcdTokenChanged | WorldCommandReceived | RobotPoseReceived
+             | RobotJoinReceived | RobotLeaveReceived | RobotGoalReceived | RobotTokenChanged
+             | FleetStateReceived)
 
 
 @dataclass
@@ -98,8 +150,12 @@ class NodeCounters:
     readings_dropped_sim: int = 0  # simulated dropouts (never sent, by design)
     batches_sent: int = 0
     commands_applied: int = 0
-    commands_malformed: int = 0  # malformed commands, poses or tilings from peers
+    commands_malformed: int = 0  # malformed commands, poses, robot or CCD messages from peers
     tilings_ignored: int = 0  # tilings of no live CCD (not followed, see TilingFollower)
+    fleet_states_ignored: int = 0  # fleet states of no live CCD, or older (see RobotBodies.fleet)
+    robot_radii_refused: int = 0  # declared radii above ccd.max_robot_radius_m (ignored)
+    robots_arrived: int = 0
+    robots_departed: int = 0
 
 
 class SensorNode:
@@ -133,6 +189,8 @@ class SensorNode:
         self._inbox: queue.SimpleQueue[InboxItem] = queue.SimpleQueue()
         self._world_lock = threading.Lock()  # the world-state queryable reads from a transport thread
         self._tiling = TilingFollower(self.keys, node_id, self.grid.shape, self._cone_bbox)
+        self._bodies = RobotBodies.from_config(cfg)
+        self._radius_warned: set[tuple[str, float]] = set()  # refusals already logged
         self._publisher: Publisher | None = None  # the untiled key's
         self._tile_publishers: dict[str, Publisher] = {}  # tile keys', declared as tilings come
         self._events_pub: Publisher | None = None
@@ -158,8 +216,15 @@ class SensorNode:
         self.bus.queryable(k.world_state(self.node_id), self._world_state_reply)
         self.bus.subscribe(k.world_commands, lambda key, payload: self._inbox.put(WorldCommandReceived(payload)))
         self.bus.subscribe(k.robot_pose_all, lambda key, payload: self._inbox.put(RobotPoseReceived(key, payload)))
+        self.bus.subscribe(k.robot_join_all, lambda key, payload: self._inbox.put(RobotJoinReceived(key, payload)))
+        self.bus.subscribe(k.robot_leave_all, lambda key, payload: self._inbox.put(RobotLeaveReceived(key, payload)))
+        self.bus.subscribe(k.robot_goal_all, lambda key, payload: self._inbox.put(RobotGoalReceived(key, payload)))
+        self.bus.liveliness_subscribe(k.robot_alive_all,
+                                      lambda key, alive: self._inbox.put(RobotTokenChanged(key, alive)),
+                                      history=True)
         self.bus.liveliness_subscribe(k.ccd_alive_all, lambda key, alive: self._inbox.put(CcdTokenChanged(key, alive)))
         self.bus.subscribe(k.ccd_tiling, lambda key, payload: self._inbox.put(TilingReceived(payload)))
+        self.bus.subscribe(k.ccd_fleet, lambda key, payload: self._inbox.put(FleetStateReceived(payload)))
         self._publisher = self.bus.publisher(k.readings(self.node_id))
         self._events_pub = self.bus.publisher(k.world_events(self.node_id), json_payload=True, command=True)
         self.bus.put(k.sensors(self.node_id), self.announcement().to_bytes())
@@ -215,20 +280,22 @@ class SensorNode:
         return batches(self.routing, ids, seqs, stamps, ranges, sent, self.batch_size)
 
     # ---- the inbox ----------------------------------------------------------------------------
-    def apply_inbox(self) -> None:
-        """Apply queued tilings, world commands and robot poses (each tick does this first)."""
+    def apply_inbox(self, now: float | None = None) -> None:
+        """Apply queued tilings, world commands and robot messages (each tick does this first);
+        ``now`` (wall clock, s) is when the robots were heard, for their silence timeout."""
+        now = time.time() if now is None else now
         while True:
             try:
                 item = self._inbox.get_nowait()
             except queue.Empty:
                 return
             try:
-                self._apply(item)
+                self._apply(item, now)
             except (WsnError, ValueError) as err:  # a bad command, pose or tiling from a peer
                 self.counters.commands_malformed += 1
                 log.warning("%s: ignored malformed message: %s", self.node_id, err)
 
-    def _apply(self, item: InboxItem) -> None:
+    def _apply(self, item: InboxItem, now: float) -> None:
         match item:
             case TilingReceived(payload):
                 msg = self._tiling.offer(Tiling.from_bytes(payload))
@@ -237,16 +304,78 @@ class SensorNode:
                 else:
                     self.follow_tiling(msg)
             case CcdTokenChanged(key, alive):
-                kept = self._tiling.ccd_token(self.keys.epoch_of(key), alive)
+                epoch = self.keys.epoch_of(key)
+                kept = self._tiling.ccd_token(epoch, alive)
                 if kept is not None:
                     self.follow_tiling(kept)
+                self._apply_bodies(self._bodies.ccd_token(epoch, alive))
             case WorldCommandReceived(payload):
                 self._apply_world_command(WorldCommand.from_bytes(payload))
             case RobotPoseReceived(key, payload):
                 pose = Pose.from_bytes(payload)
                 robot_id = self.keys.robot_of(key)
-                with self._world_lock:
-                    self.world.set_robot(robot_id, pose.x, pose.y, self.cfg.robot.radius_m)
+                self._apply_bodies(self._bodies.pose(robot_id, pose.x, pose.y, pose.stamp, now))
+            case RobotJoinReceived(key, payload):
+                desc = RobotDescription.from_bytes(payload)
+                robot_id = self.keys.robot_of(key)
+                if self._bodies.declared(robot_id) != desc.radius_m:  # not a repeat
+                    log.info("%s: robot %s joins (radius %.3f m)", self.node_id, robot_id, desc.radius_m)
+                self._declare(robot_id, desc.radius_m, new_session=True)
+            case RobotGoalReceived(key, payload):
+                goal = Goal.from_bytes(payload)
+                robot_id = self.keys.robot_of(key)
+                if goal.radius_m is not None:
+                    self._declare(robot_id, goal.radius_m, new_session=False)
+            case RobotLeaveReceived(key, payload):
+                RobotLeave.from_bytes(payload)  # a malformed one is counted, not obeyed
+                self._apply_bodies(self._bodies.left(self.keys.robot_of(key)))
+            case RobotTokenChanged(key, alive):
+                self._apply_bodies(self._bodies.token(self.keys.robot_of(key), alive))
+            case FleetStateReceived(payload):
+                changes = self._bodies.fleet(FleetState.from_bytes(payload))
+                if changes is None:
+                    self.counters.fleet_states_ignored += 1
+                else:
+                    self._apply_bodies(changes)
+
+    def _declare(self, robot_id: str, radius_m: float, *, new_session: bool) -> None:
+        changes = self._bodies.declare(robot_id, radius_m, new_session=new_session)
+        if changes is not None:
+            self._apply_bodies(changes)
+            return
+        self.counters.robot_radii_refused += 1
+        if (robot_id, radius_m) not in self._radius_warned:  # goals are re-sent: warn once
+            if len(self._radius_warned) >= RobotBodies.MAX_ABSENT:
+                self._radius_warned.clear()
+            self._radius_warned.add((robot_id, radius_m))
+            log.warning("%s: robot %s declares radius %.3f m, above ccd.max_robot_radius_m %.3f m: "
+                        "ignored (the CCD refuses it too)", self.node_id, robot_id, radius_m,
+                        self._bodies.max_radius_m)
+
+    def _apply_bodies(self, changes: list[BodyChange]) -> None:
+        """Apply ``RobotBodies``' decisions to the world (on the loop's thread)."""
+        if not changes:
+            return
+        with self._world_lock:
+            for change in changes:
+                match change:
+                    case Placed(robot_id, x_m, y_m, radius_m):
+                        self.world.set_robot(robot_id, x_m, y_m, radius_m)
+                    case Removed(robot_id):
+                        self.world.remove_robot(robot_id)
+        for change in changes:
+            match change:
+                case Placed(robot_id, x_m, y_m, radius_m, source, arrived=True):
+                    self.counters.robots_arrived += 1
+                    log.info("%s: robot %s arrives at (%.2f, %.2f): simulated with radius %.3f m (%s)",
+                             self.node_id, robot_id, x_m, y_m, radius_m, source)
+                case Placed(robot_id, _x, _y, radius_m, source, resized=True):
+                    log.info("%s: robot %s now simulated with radius %.3f m (%s)", self.node_id,
+                             robot_id, radius_m, source)
+                case Removed(robot_id, why):
+                    self.counters.robots_departed += 1
+                    log.info("%s: robot %s departs (%s): removed from the simulated world",
+                             self.node_id, robot_id, why)
 
     def _apply_world_command(self, cmd: WorldCommand) -> None:
         with self._world_lock:
@@ -261,7 +390,8 @@ class SensorNode:
         """One round: apply queued messages, advance the world, publish all hosted readings."""
         now = time.time() if now is None else now
         t = self.scenario_time(now)
-        self.apply_inbox()
+        self.apply_inbox(now)
+        self._apply_bodies(self._bodies.expire(now))  # silent robots leave the world
         with self._world_lock:
             events = self.world.advance(t)
             geometry = self.world.geometry()

@@ -28,14 +28,15 @@ PACKAGES = ("wsn_common", "ccd_server", "sensor_nodes", "robot_client")
 PROCESS_PACKAGES = ("ccd_server", "sensor_nodes", "robot_client")
 
 #: Pure modules: no Zenoh, no asyncio, no transport, no service shell, no CLI.
-PURE_PREFIXES = ("wsn_common", "ccd_server.mapping", "ccd_server.planning")
+PURE_PREFIXES = ("wsn_common", "ccd_server.mapping", "ccd_server.planning", "ccd_server.fleet")
 PURE_MODULES = ("sensor_nodes.sonar", "sensor_nodes.routing", "robot_client.kinematics",
-                "robot_client.follower", "robot_client.local_nav", "ccd_server.viewer.state",
+                "robot_client.follower", "robot_client.local_nav", "robot_client.keep_clear",
+                "sensor_nodes.robots", "ccd_server.tools.fleet_sim", "ccd_server.viewer.state",
                 "ccd_server.viewer.keyclass", "ccd_server.viewer.web_raster", "ccd_server.viewer.web_scene",
                 "ccd_server.viewer.web_actions")
 IMPURE_PREFIXES = ("wsn_common.io",)
 FORBIDDEN_IN_PURE = ("zenoh", "asyncio", "wsn_common.io", "ccd_server.service")
-CCD_SUBPACKAGES = ("mapping", "planning", "service", "tools")
+CCD_SUBPACKAGES = ("mapping", "planning", "fleet", "service", "tools")
 
 
 @dataclass(frozen=True)

@@ -258,3 +258,73 @@ def test_plan_ids_compare_only_within_one_ccd_epoch():
     assert f.on_plan(1, [[0.0, 0.0], [0.0, 1.0]], "new_goal", 0.1, "new")  # a restarted CCD
     assert f.plan_id == 1 and f.ccd_epoch == "new"
     assert not f.on_plan(1, [[9.0, 9.0]], "refresh", 0.2, "new")
+
+
+# ---- hold points, cancellation, plans that re-confirm the course (the fleet's plans) ----------------
+
+
+def test_a_plan_that_is_not_final_ends_holding_not_arrived_and_the_next_plan_drives_on():
+    hold = [[0.5, 0.5], [1.5, 0.5]]  # a wait plan: its last waypoint is a hold point
+    f = PlanFollower(CFG)
+    assert f.on_plan(1, hold, "wait", 0.0, final=False)
+    log, s = simulate(f, RobotState.at_rest(0.5, 0.5), 0.0, 4.0, resend=(1, hold))
+    assert f.status == FollowerStatus.HOLDING and "arrived" not in {st for _, _, st, _ in log}
+    assert abs(s.x - 1.5) <= TOL and s.speed == 0.0 and not f.final
+    assert f.command(s, 10.0) == (0.0, 0.0) and f.status == "holding"  # it waits
+    goal = [[1.5, 0.5], [2.5, 0.5]]
+    assert f.on_plan(2, goal, "map_changed", 10.0)  # released: final again
+    log, end = simulate(f, s, 10.0, 4.0, resend=(2, goal))
+    assert f.status == FollowerStatus.ARRIVED and abs(end.x - 2.5) <= TOL
+
+
+def test_a_single_waypoint_hold_plan_holds_where_the_robot_is():
+    f = PlanFollower(CFG)
+    f.on_plan(1, [[1.0, 1.0]], "wait", 0.0, final=False)
+    assert f.command(RobotState.at_rest(1.0, 1.01), 0.0) == (0.0, 0.0)
+    assert f.status == FollowerStatus.HOLDING
+
+
+def test_a_cancelled_plan_stops_the_robot_as_cancelled():
+    path = [[0.5, 0.5], [4.5, 0.5]]
+    f = PlanFollower(CFG)
+    f.on_plan(1, path, "new_goal", 0.0)
+    _, s = simulate(f, RobotState.at_rest(0.5, 0.5), 0.0, 1.0, resend=(1, path))
+    assert s.speed > 0.4
+    assert f.on_plan(2, [], "cancelled", 1.0)
+    assert f.status == FollowerStatus.CANCELLED
+    log, end = simulate(f, s, 1.0, 1.5, resend=(2, []))
+    assert end.speed == 0.0 and all(st == "cancelled" for _, _, st, _ in log)
+
+
+@pytest.mark.parametrize("course", ["same waypoints", "from where the CCD saw the robot"])
+def test_a_new_plan_of_the_same_course_does_not_slow_the_robot(course):
+    path = [[0.5, 0.5], [2.5, 0.5], [2.5, 2.5]]  # a corner far ahead
+    f = PlanFollower(CFG)
+    f.on_plan(1, path, "new_goal", 0.0)
+    log1, s = simulate(f, RobotState.at_rest(0.5, 0.5), 0.0, 2.0, resend=(1, path))
+    assert s.speed == pytest.approx(CFG.max_speed_mps)
+    # the CCD planned from a pose 0.1 s old (a network trip and a planning step): 5 cm behind
+    again = path if course == "same waypoints" else [[s.x - 0.05, 0.5], [2.5, 0.5], [2.5, 2.5]]
+    speeds = []
+    for k, plan_id in enumerate(range(2, 8)):  # a new id every 0.2 s, as a busy CCD's replans come
+        assert f.on_plan(plan_id, again, "map_changed", 2.0 + 0.2 * k)
+        log, s = simulate(f, s, 2.0 + 0.2 * k, 0.2, resend=(plan_id, again))
+        speeds += [q.speed for _, q, _, _ in log]
+        if course != "same waypoints":
+            again = [[s.x - 0.05, 0.5], [2.5, 0.5], [2.5, 2.5]]
+    assert min(speeds) == pytest.approx(CFG.max_speed_mps)  # not a step slower
+    assert f.next_index == 1 and f.status == "following"
+
+
+def test_plan_order_judges_before_it_commits():
+    from robot_client.follower import PlanOrder, PlanVerdict
+
+    order = PlanOrder(stale_plan_s=1.0)
+    assert order.judge(5, "e", 0.0) == PlanVerdict.NEW and order.plan_id is None  # only looked
+    order.take(5, "e", 0.0)
+    assert order.judge(5, "e", 0.5) == PlanVerdict.SAME
+    assert order.judge(4, "e", 0.5) == PlanVerdict.LATE
+    assert order.judge(4, "other", 0.5) == PlanVerdict.NEW  # another epoch: ids do not compare
+    order.heard(0.9)
+    assert not order.is_stale(1.8) and order.is_stale(1.95)
+    assert order.judge(4, "e", 1.95) == PlanVerdict.NEW  # stale: what the CCD still sends

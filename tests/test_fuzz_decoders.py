@@ -55,6 +55,11 @@ VALID_JSON: dict[str, bytes] = {
     "Goal": b'{"x": 4.875, "y": 0.125, "radius_m": 0.08}',
     "PathMsg": b'{"plan_id": 5, "map_version": 1, "waypoints": [[1.0, 2.0], [3.0, 4.0]], "cost": 1.5,'
                b' "reason": "new_goal", "stamp": 1.0, "ccd_epoch": "ab12"}',
+    "RobotDescription": b'{"radius_m": 0.08, "max_speed_mps": 0.5}',
+    "RobotLeave": b'{"reason": "shift over"}',
+    "GoalCancel": b'{}',
+    "FleetState": b'{"robots": [{"id": "r1", "radius_m": 0.08, "phase": "moving", "x": 1.0, "y": 2.0,'
+                  b' "goal": [3.0, 4.0], "plan_id": 7, "blocked_by": []}], "stamp": 1.0, "ccd_epoch": "ab12"}',
 }
 
 

@@ -134,7 +134,9 @@ async def test_obstacle_on_the_path_reroutes_the_robot(system):
     assert np.abs(ys - y0).max() > 0.25  # it goes around the wall
 
 
-async def test_other_robots_are_obstacles_but_a_robot_is_not_blocked_by_itself(system):
+async def test_parked_robots_are_obstacles_but_a_robot_is_not_blocked_by_itself(system):
+    """b has no goal yet (parked): a plans around it. Then b gets a goal: its own echoes do not
+    box it in."""
     keys, bus = system.keys, system.peer()
     plans: dict[str, list[PathMsg]] = {"a": [], "b": []}
     for rid in plans:
@@ -147,9 +149,11 @@ async def test_other_robots_are_obstacles_but_a_robot_is_not_blocked_by_itself(s
             bus.put(keys.robot_pose(rid), Pose(x=x, y=ya, stamp=time.time()).to_bytes(), command=True)
         await asyncio.sleep(0.05)
     bus.put(keys.robot_goal("a"), Goal(cell=18).to_bytes(), command=True)
+    await wait_for(lambda: plans["a"], timeout_s=5, what="a plan for a")
+    pa = plans["a"][-1]
     bus.put(keys.robot_goal("b"), Goal(cell=31).to_bytes(), command=True)
-    await wait_for(lambda: plans["a"] and plans["b"], timeout_s=5, what="plans for a and b")
-    pa, pb = plans["a"][-1], plans["b"][-1]
+    await wait_for(lambda: plans["b"], timeout_s=5, what="a plan for b")
+    pb = plans["b"][-1]
     assert pb.waypoints, f"robot b was boxed in by its own echo: {pb}"
     wa = np.asarray(pa.waypoints)
     # a's path keeps clear of b's disc (radius + a's radius)

@@ -64,8 +64,10 @@ async def test_a_goal_off_the_map_is_refused_with_an_empty_plan(ccd):
     assert plans[0].reason == "no_path" and plans[0].waypoints == []
 
 
-async def test_a_malformed_goal_is_counted_and_ignored(ccd):
+async def test_a_malformed_goal_is_counted_and_answered(ccd):
+    """Answered on the robot's path key, so a client does not re-send it for ever."""
     maps, nav, robot, plans = ccd
     robot.put(KEYS.robot_goal("r1"), b"{not json", command=True)
-    await wait_for(lambda: nav.malformed == 1, what="the malformed goal counted")
-    assert plans == []
+    await wait_for(lambda: nav.malformed == 1 and plans, what="the malformed goal counted and answered")
+    assert plans[0].reason == "no_path" and plans[0].waypoints == []
+    assert plans[0].detail.startswith("bad_goal: ")

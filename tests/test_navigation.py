@@ -165,7 +165,9 @@ def test_a_cheaper_way_opening_elsewhere_gives_cheaper_path():
     S2 = S.copy()
     S2[box(0.72, 0.3, 0.78, 0.55)] = 1.0  # a gap far below the current path opens
     change_map(nav, S2, U)
-    msg = only(nav.due(1.0 + STEP_S, 2))
+    assert nav.due(1.0 + STEP_S, 2) == []  # not within planner.cheaper_min_interval_s of the last plan
+    nav.robots["a"].dirty = True
+    msg = only(nav.due(1.0 + CFG.planner.cheaper_min_interval_s, 2))
     assert msg.reason == "cheaper_path" and msg.cost < detour.cost * 0.9
     assert msg.reason is PlanReason.CHEAPER_PATH
     assert max(y for _x, y in msg.waypoints) < 0.7  # through the new gap

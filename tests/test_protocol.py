@@ -161,6 +161,12 @@ SAMPLES = {
     "Tiling": {"spec": "2x1", "raster_shape": [200, 200], "stamp": 1.0,
                "tiles": [{"id": "r0c0", "region": [0, 200, 0, 100]}, {"id": "r0c1", "region": [0, 200, 100, 200]}]},
     "RobotDiscs": {"discs": [[1.0, 2.0, 0.08]], "stamp": 1.0},
+    "RobotDescription": {"radius_m": 0.08, "max_speed_mps": 0.5},
+    "RobotLeave": {"reason": "shift over"},
+    "GoalCancel": {},
+    "FleetState": {"robots": [{"id": "r1", "radius_m": 0.08, "phase": "waiting", "x": 1.0, "y": 2.0,
+                               "goal": [3.0, 4.0], "blocked_by": ["r2"]}],
+                   "stamp": 1.0, "ccd_epoch": "3f9c2a7d41b06e85"},
 }
 
 
@@ -320,7 +326,9 @@ def test_doc_names_every_key_and_message():
     for key in ("{p}/readings/{node_id}", "{p}/nodes/{node_id}", "{p}/sensors/{node_id}",
                 "{p}/world/obstacles", "{p}/world/events/{node_id}", "{p}/world/state/{node_id}",
                 "{p}/ccd/map", "{p}/ccd/status", "{p}/ccd/map/updates",
-                "{p}/robots/{robot_id}/pose", "{p}/robots/{robot_id}/goal", "{p}/robots/{robot_id}/path"):
+                "{p}/robots/{robot_id}/pose", "{p}/robots/{robot_id}/goal", "{p}/robots/{robot_id}/path",
+                "{p}/robots/{robot_id}/join", "{p}/robots/{robot_id}/leave", "{p}/robots/{robot_id}/cancel",
+                "{p}/robots/{robot_id}/alive", "{p}/ccd/fleet"):
         assert f"`{key}`" in text, key
     for name in JSON_MESSAGES:
         assert f"`{name}`" in text, name

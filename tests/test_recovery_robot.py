@@ -12,10 +12,10 @@ import time
 
 import pytest
 
-from robot_client.ccd_navigation import CcdNavigation
+from robot_client.ccd_navigation import LinkCore
 from robot_client.client import RobotClient
-from robot_client.follower import FollowerStatus, PlanFollower
-from wsn_common.protocol import Goal, PlanReason
+from robot_client.follower import FollowerStatus
+from wsn_common.protocol import Goal, PathMsg, PlanReason, RobotDescription
 
 from conftest import wait_for_sync
 from test_robot_client import FakeCcd, cfg, keys, running  # noqa: F401 (fixtures)
@@ -33,18 +33,22 @@ def keep_alive(ccd: FakeCcd, robot, plan_id: int, waypoints, until) -> None:
 
 
 def test_fresh_plans_need_no_goal_and_a_stale_plan_brings_the_goal_back(cfg):
-    """The pure rule: ``goal_wanted`` says why the CCD may not know the goal."""
-    nav = CcdNavigation(cfg, None, "r1", GOAL)  # type: ignore[arg-type]  # never started
-    f = PlanFollower(cfg.robot)
-    assert nav.goal_wanted(0.0, f) == "no_ccd"
-    nav.following.token("e1", True)
-    assert nav.following.accepts("e1")
-    assert nav.goal_wanted(0.0, f) is None  # following a live CCD, no plan yet taken: not stale
-    f.on_plan(1, [], PlanReason.NO_PATH, 10.0, "e1")
-    assert nav.goal_wanted(10.0 + cfg.robot.stale_plan_s / 2, f) is None
-    assert nav.goal_wanted(10.0 + 1.01 * cfg.robot.stale_plan_s, f) == "stale"  # a stale no_path too
-    nav.following.token("e1", False)
-    assert nav.goal_wanted(10.0, f) == "no_ccd"
+    """The pure rule: ``LinkCore.wanted`` says why the CCD may not know the goal."""
+    core = LinkCore("r1", cfg, RobotDescription(radius_m=cfg.robot.radius_m))
+    core.join(0.0)
+    core.set_goal(GOAL, 0.0)
+    assert core.wanted(0.0) == "no_ccd"
+    core.on_token("e1", True, 0.0)
+    assert core.wanted(0.0) == "no_ccd"  # a live CCD, but none followed before its first plan
+    no_path = PathMsg(plan_id=1, map_version=1, waypoints=[], cost=-1.0, reason=PlanReason.NO_PATH,
+                      stamp=10.0, detail="unreachable", ccd_epoch="e1")
+    assert core.on_path(no_path, 10.0) is not None
+    assert core.wanted(10.0 + cfg.robot.stale_plan_s / 2) is None
+    assert core.wanted(10.0 + 1.01 * cfg.robot.stale_plan_s) == "stale"  # a stale no_path too
+    assert core.on_path(no_path.model_copy(update={"reason": PlanReason.REFRESH}), 10.9) is None
+    assert core.wanted(10.0 + 1.01 * cfg.robot.stale_plan_s) is None  # the keep-alive counts
+    core.on_token("e1", False, 11.0)
+    assert core.wanted(11.0) == "no_ccd"
 
 
 def test_a_restarted_ccd_hears_the_goal_at_once_and_the_robot_follows_it(cfg, network, keys, running):

@@ -27,8 +27,14 @@ def explained(ranges, discs=ROBOT, index=None, margin=MARGIN):
 
 
 def test_echo_at_the_robot_is_explained_within_the_margin():
-    #                 exact  +2 cm  -2 cm  +4 cm (beyond margin)
-    assert explained([0.10, 0.12, 0.08, 0.14]) == [True, True, True, False]
+    #                 exact  +2 cm  -2 cm  -4 cm (in front, beyond margin)
+    assert explained([0.10, 0.12, 0.08, 0.06]) == [True, True, True, False]
+
+
+def test_echo_inside_the_declared_disc_is_the_robot():
+    """A real body smaller than the declared footprint echoes from inside the disc: up to its
+    centre (0.15 m) plus the margin it is the robot, beyond that it is something else."""
+    assert explained([0.14, 0.15, 0.17, 0.19]) == [True, True, True, False]
 
 
 def test_no_echo_is_never_explained():
@@ -72,7 +78,8 @@ def test_no_robots_or_no_readings():
 
 
 def test_tiny_margin_needs_a_near_exact_match():
-    assert explained([0.10, 0.101], margin=1e-9) == [True, False]
+    """In front of the disc, a tiny margin admits only the near surface; behind the centre, nothing."""
+    assert explained([0.10, 0.099, 0.151], margin=1e-9) == [True, False, False]
 
 
 def test_the_echo_range_is_the_robot_s_expected_range_or_nan():

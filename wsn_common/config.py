@@ -231,7 +231,9 @@ class PlannerConfig(_Model):
         0.05, ge=0, description="map points within robot radius + this of the robot are its own body"
     )
     cheaper_fraction: float = Field(
-        0.02, ge=0, lt=1, description="a repaired path must be this much cheaper to replace the current one")
+        0.05, ge=0, lt=1, description="a repaired path must be this much cheaper to replace the current one")
+    cheaper_min_interval_s: float = Field(
+        1.0, ge=0, description="a cheaper path found away from the current one replaces it at most this often")
     block_hysteresis: float = Field(
         0.1, ge=0, lt=1, description="S margin below the safe threshold that makes a current plan blocked")
     waypoint_cost_tolerance: float = Field(
@@ -254,6 +256,35 @@ class RobotConfig(_Model):
     goal_resend_s: float = Field(0.5, gt=0, description="re-send the goal this often until a plan comes")
     start_cell: int | None = Field(None, ge=1)
     goal_cell: int | None = Field(None, ge=1)
+
+
+class FleetConfig(_Model):
+    """Coordination of all robots by the CCD (docs/FLEET.md): prioritised planning with
+    space-time reservations along each robot's path, yielding, deadlock resolution, and the hard
+    separation guard on every plan sent."""
+
+    enabled: bool = Field(True, description="off: every robot is planned alone (other robots only as discs)")
+    step_s: float = Field(0.1, gt=0, description="time step of the space-time reservations")
+    horizon_s: float = Field(8.0, gt=0, description="how far ahead robots reserve space-time")
+    separation_margin_m: float = Field(
+        0.06, ge=0, description="reservations keep two robots this much farther apart than their radii")
+    guard_margin_m: float = Field(
+        0.02, ge=0, description="no plan sent brings a robot within the sum of radii + this of another")
+    guard_lookahead_m: float = Field(
+        0.3, gt=0, description="how much of each plan's start the separation guard checks")
+    retreat_clearance_m: float = Field(
+        0.05, ge=0, description="a yielding robot stands this much clear of the other's reserved path")
+    retreat_reached_m: float = Field(
+        0.04, gt=0, description="a yielding robot this close to its retreat point is there (above the "
+                                "robots' waypoint tolerance)")
+    deadlock_after_s: float = Field(
+        3.0, gt=0, description="a robot waiting this long on robots that do not progress: re-prioritise")
+    hold_advance_m: float = Field(
+        0.25, ge=0, description="a hold point moved forward by less than this is not sent as a new plan")
+    max_reorders: int = Field(8, ge=0, description="priority changes tried per coordination round")
+    seed: int = Field(0, description="seed of the random re-prioritisation after a deadlock")
+    publish_interval_s: float = Field(
+        0.2, gt=0, description="ccd/fleet (every robot's accepted footprint and phase) is published this often")
 
 
 # --------------------------------------------------------------------------------------------
@@ -415,6 +446,7 @@ class ScenarioConfig(_Model):
     world: WorldConfig = Field(default_factory=WorldConfig)
     planner: PlannerConfig = Field(default_factory=PlannerConfig)
     robot: RobotConfig = Field(default_factory=RobotConfig)
+    fleet: FleetConfig = Field(default_factory=FleetConfig)
     network: NetworkConfig = Field(default_factory=NetworkConfig)
     nodes: NodesConfig = Field(default_factory=NodesConfig)
     ccd: CcdConfig = Field(default_factory=CcdConfig)

@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from wsn_common.config import Shape
+from wsn_common.config import AreaConfig, Shape
 from wsn_common.errors import ConfigError, MessageError
 
 PROTOCOL_VERSION = 1
@@ -59,6 +59,12 @@ class Keys:
         self.robot_pose_all = f"{p}/robots/*/pose"
         self.robot_goal_all = f"{p}/robots/*/goal"
         self.robot_path_all = f"{p}/robots/*/path"
+        # the robot lifecycle (docs/PROTOCOL.md §7): join, leave, cancel a goal, liveliness
+        self.robot_join_all = f"{p}/robots/*/join"
+        self.robot_leave_all = f"{p}/robots/*/leave"
+        self.robot_cancel_all = f"{p}/robots/*/cancel"
+        self.robot_alive_all = f"{p}/robots/*/alive"
+        self.ccd_fleet = f"{p}/ccd/fleet"
         # the CCD's routing request to the nodes, and the tiled CCD's internal keys
         self.ccd_tiling = f"{p}/ccd/tiling"
         self.ccd_robot_discs = f"{p}/ccd/robot_discs"
@@ -99,6 +105,18 @@ class Keys:
 
     def robot_path(self, robot_id: str) -> str:
         return f"{self.prefix}/robots/{self._check('robot', robot_id)}/path"
+
+    def robot_join(self, robot_id: str) -> str:
+        return f"{self.prefix}/robots/{self._check('robot', robot_id)}/join"
+
+    def robot_leave(self, robot_id: str) -> str:
+        return f"{self.prefix}/robots/{self._check('robot', robot_id)}/leave"
+
+    def robot_cancel(self, robot_id: str) -> str:
+        return f"{self.prefix}/robots/{self._check('robot', robot_id)}/cancel"
+
+    def robot_alive(self, robot_id: str) -> str:
+        return f"{self.prefix}/robots/{self._check('robot', robot_id)}/alive"
 
     def ccd_alive(self, epoch: str) -> str:
         return f"{self.prefix}/ccd/alive/{self._check('ccd epoch', epoch)}"
@@ -331,6 +349,65 @@ class WorldState(Message):
     obstacles: list[dict]
 
 
+class AreaInfo(Message):
+    """The mapped floor, so a client can turn a cell id into metres (docs/PROTOCOL.md §1):
+    cells are numbered 1..``n_cells`` row by row from the top-left corner, ``cells_x`` per row;
+    the fine raster has ``raster_shape`` = ``[rows, cols]`` points, row 0 at the top."""
+
+    width_m: float
+    height_m: float
+    cell_m: float
+    resolution_m: float
+    cells_x: int
+    cells_y: int
+    n_cells: int
+    raster_shape: list[int] = Field(min_length=2, max_length=2)
+
+    @classmethod
+    def of(cls, area: AreaConfig) -> "AreaInfo":
+        cx, cy = round(area.width_m / area.cell_m), round(area.height_m / area.cell_m)
+        per_cell = round(area.cell_m / area.resolution_m)
+        return cls(width_m=area.width_m, height_m=area.height_m, cell_m=area.cell_m,
+                   resolution_m=area.resolution_m, cells_x=cx, cells_y=cy, n_cells=cx * cy,
+                   raster_shape=[cy * per_cell, cx * per_cell])
+
+
+class RobotPhase(StrEnum):
+    """Where a robot is in its lifecycle, as the CCD sees it (``FleetRobot.phase``)."""
+
+    JOINED = "joined"  # known (joined, or heard), no goal: a parked obstacle for the others
+    MOVING = "moving"  # has a goal and a plan to it
+    WAITING = "waiting"  # has a goal, holds (or drives to a hold point) while another robot passes
+    YIELDING = "yielding"  # leaves another robot's way (a retreat plan)
+    ARRIVED = "arrived"  # at its goal: a parked obstacle for the others
+    NO_PATH = "no_path"  # has a goal, no way to it now (a parked obstacle)
+
+
+class FleetRobot(Message):
+    """One robot as the CCD knows it (``FleetState``, ``CcdStatus.fleet``)."""
+
+    id: str = Field(pattern=NODE_ID_PATTERN)
+    radius_m: float
+    phase: RobotPhase
+    x: float | None = None
+    y: float | None = None
+    goal: tuple[float, float] | None = None
+    max_speed_mps: float | None = None
+    plan_id: int | None = None
+    blocked_by: list[str] = Field(default_factory=list)
+
+
+class FleetState(Message):
+    """``{prefix}/ccd/fleet``, CCD -> sensor nodes, robots, viewers: every robot the CCD
+    plans for, with its accepted footprint (published every ``fleet.publish_interval_s`` and
+    at once when a robot joins or leaves). Sensor nodes simulate each robot with this radius,
+    robot clients keep clear of these discs."""
+
+    robots: list[FleetRobot]
+    stamp: float
+    ccd_epoch: str | None = Field(None, pattern=NODE_ID_PATTERN)
+
+
 class CcdStatus(Message):
     """Reply of ``{prefix}/ccd/status``.
 
@@ -347,6 +424,8 @@ class CcdStatus(Message):
     (``sensors``, ``pose``, ``goal``, ...); ``messages_refused`` well-formed ones the CCD would
     not take, by ``class:reason`` (e.g. ``sensors:no_token``, ``goal:radius_too_large``);
     ``task_restarts`` how often each supervised long-running task died and was restarted.
+    ``area`` gives the floor's size, cell size and raster resolution; ``fleet`` the robots
+    the CCD plans for (as in ``{prefix}/ccd/fleet``).
     """
 
     map_version: int
@@ -368,6 +447,8 @@ class CcdStatus(Message):
     messages_malformed: dict[str, int] = Field(default_factory=dict)
     messages_refused: dict[str, int] = Field(default_factory=dict)
     task_restarts: dict[str, int] = Field(default_factory=dict)
+    area: AreaInfo | None = None
+    fleet: list[FleetRobot] = Field(default_factory=list)
 
 
 class TileInfo(Message):
@@ -499,6 +580,32 @@ class Pose(Message):
     stamp: float
 
 
+class RobotDescription(Message):
+    """``{prefix}/robots/{robot_id}/join``, robot -> CCD and sensor nodes: who is joining.
+
+    ``radius_m``: the footprint (a disc) the CCD plans for, the echo filter explains, the
+    simulator simulates and the other robots keep clear of; the CCD refuses one above
+    ``ccd.max_robot_radius_m`` (a ``no_path`` whose ``detail`` says so). ``max_speed_mps``:
+    the speed the CCD schedules the robot at (default ``robot.max_speed_mps``)."""
+
+    radius_m: float = Field(gt=0, le=10)
+    max_speed_mps: float | None = Field(None, gt=0, le=20)
+
+
+class RobotLeave(Message):
+    """``{prefix}/robots/{robot_id}/leave``, robot -> CCD and sensor nodes: the robot leaves
+    (its goal is cancelled, its disc leaves the plans and the simulated world)."""
+
+    reason: str | None = Field(None, max_length=200)
+
+
+class GoalCancel(Message):
+    """``{prefix}/robots/{robot_id}/cancel``, robot or operator -> CCD: drop the current goal;
+    the robot stays known (a parked obstacle) and gets a ``cancelled`` plan (stop)."""
+
+    reason: str | None = Field(None, max_length=200)
+
+
 class Goal(Message):
     """``{prefix}/robots/{robot_id}/goal``, robot or operator -> CCD: a point or a cell ID."""
 
@@ -525,6 +632,9 @@ class PlanReason(StrEnum):
     CHEAPER_PATH = "cheaper_path"  # a path cheaper by planner.cheaper_fraction was found
     REFRESH = "refresh"  # the same plan again, so it does not go stale
     NO_PATH = "no_path"  # no plan: stop and wait for a newer one (``detail`` says why)
+    WAIT = "wait"  # drive to the last waypoint (a hold point) and stop: another robot passes first
+    YIELD = "yield"  # leave another robot's way: drive to the last waypoint (a retreat point)
+    CANCELLED = "cancelled"  # the goal was cancelled: stop (empty waypoints)
     LOCAL_REPLAN = "local_replan"  # a --local-only robot's own plan (never sent by the CCD)
 
 
@@ -536,13 +646,16 @@ class NoPathDetail(StrEnum):
     GOAL_LETHAL = "goal_lethal"  # the footprint at the goal touches unsafe points
     UNREACHABLE = "unreachable"  # both ends are free but no safe path joins them
     NO_PLAN = "no plan"  # the CCD has no plan yet (no pose or no map)
+    BAD_GOAL = "bad_goal"  # the goal message was malformed (the CCD answers it, see PROTOCOL §7)
 
 
 class PathMsg(Message):
     """``{prefix}/robots/{robot_id}/path``, CCD -> robot.
 
     ``reason`` is a ``PlanReason``. An empty ``waypoints`` list comes with ``reason = "no_path"``
-    and a ``detail`` from ``NoPathDetail``. ``ccd_epoch`` is the sending CCD's per-start random
+    and a ``detail`` from ``NoPathDetail`` (or ``"cancelled"``). ``final`` is False when the last
+    waypoint is not the goal but a hold or retreat point (``wait``, ``yield``): stop there and
+    wait for the next plan, which comes without asking. ``ccd_epoch`` is the sending CCD's per-start random
     id (its token ``{prefix}/ccd/alive/{ccd_epoch}``); ``plan_id`` increases within an epoch
     only. Robots take plans only from the live CCD they follow (docs/PROTOCOL.md §7).
     """
@@ -555,6 +668,7 @@ class PathMsg(Message):
     stamp: float
     detail: str | None = None
     ccd_epoch: str | None = Field(None, pattern=NODE_ID_PATTERN)
+    final: bool = True
 
 
 JSON_MESSAGES: dict[str, type[Message]] = {
@@ -568,6 +682,10 @@ JSON_MESSAGES: dict[str, type[Message]] = {
     "RobotDiscs": RobotDiscs,
     "Pose": Pose,
     "Goal": Goal,
+    "RobotDescription": RobotDescription,
+    "RobotLeave": RobotLeave,
+    "GoalCancel": GoalCancel,
+    "FleetState": FleetState,
     "PathMsg": PathMsg,
 }
 

@@ -1,8 +1,9 @@
 """Which readings a known robot's own body explains (pure).
 
 The sensors see robots too. A robot must not be blocked by its own echo, so the CCD marks a
-reading as *robot-explained* when a known robot disc lies in that sensor's cone and the range
-matches the distance to the disc within a margin. A sonar reports only its nearest echo, so a
+reading as *robot-explained* when a known robot disc lies in that sensor's cone and the echo
+lies at or inside the declared disc: from its near surface (less a margin) to its centre, so a
+robot whose real body is smaller than the footprint it declared is still explained. A sonar reports only its nearest echo, so a
 robot in a cone blinds the sensor to everything beyond it (a robot in a cell's centre blinds
 all four corner sensors of the cell). Such a reading says nothing new about the static world:
 ``map_core`` never applies its occupied arc: it holds that sensor's earlier evidence
@@ -64,6 +65,11 @@ def robot_echo_range(
         i = index[near]
         expected = first_hit_circles(sensors.x_m[i], sensors.y_m[i], sensors.heading_rad[i],
                                      sensors.aperture_rad[i], sensors.max_range_m[i], cx, cy, r)
-        hit = np.isfinite(expected) & (np.abs(ranges[near] - expected) <= margin_m)
+        # the echo is at or inside the declared disc: from its near surface (less the margin)
+        # to its centre (a smaller real body than declared echoes from inside the disc)
+        centre = np.hypot(sensors.x_m[i] - cx, sensors.y_m[i] - cy)
+        r_near = ranges[near]
+        hit = (np.isfinite(expected) & (r_near >= expected - margin_m)
+               & (r_near <= np.maximum(expected, centre) + margin_m))
         explained[near[hit]] = np.fmin(explained[near[hit]], expected[hit])
     return explained

@@ -32,17 +32,19 @@ block the others for ever.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ccd_server.planning.costmap import CostField, raster_position
+from ccd_server.planning.traffic import HOLD, PLAN, YIELD, Traffic
 from wsn_common.config import ScenarioConfig
 from wsn_common.discs import dilate_disc, disc_offsets
 from wsn_common.errors import PlanningError
 from wsn_common.geometry import Grid
 from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, path_cost, rc_to_xy, xy_to_rc
-from wsn_common.protocol import Goal, NoPathDetail, PathMsg, PlanReason, Pose
+from wsn_common.protocol import (FleetRobot, Goal, NoPathDetail, PathMsg, PlanReason, Pose, RobotDescription,
+                                 RobotPhase)
 from wsn_common.regions import DirtyRegion
 
 NO_PATH_COST = -1.0  # the cost field of a no_path message (JSON has no infinity)
@@ -67,6 +69,23 @@ class RobotTrack:
     last_sent_t: float = -1e18
     last_msg: PathMsg | None = None
     last_heard_t: float = -1e18  # CCD time of its last pose or goal
+    max_speed_mps: float | None = None  # declared on join (None: robot.max_speed_mps)
+    goal_t: float = 0.0  # CCD time of its goal: the fleet's priority (first come, first served)
+    phase: RobotPhase = RobotPhase.JOINED
+    blocked_by: tuple[str, ...] = ()
+    sent_kind: str | None = None  # what it was last sent: traffic.PLAN, HOLD or YIELD
+    sent_path: np.ndarray | None = None  # the waypoints of the last hold or yield sent
+    waiting_since: float | None = None  # CCD time it began to wait on other robots
+    avoid: dict[str, float] = field(default_factory=dict)  # robots it routes around, until CCD time
+    new_plan_t: float = -1e18  # CCD time of its last new plan (not a refresh)
+
+    @property
+    def parked(self) -> bool:
+        """No goal, or arrived: an obstacle in the other robots' maps. A robot on ``no_path``
+        keeps its goal and is a stationary member of the fleet's schedule instead: were it an
+        obstacle, two robots whose goals are each other's places would hold each other on
+        ``goal_lethal`` for ever."""
+        return self.phase in (RobotPhase.JOINED, RobotPhase.ARRIVED)
 
 
 class Navigator:
@@ -80,6 +99,7 @@ class Navigator:
         self.robots: dict[str, RobotTrack] = {}
         self.corridor_pts = cfg.planner.corridor_m / grid.resolution_m
         self.no_path_rechecks = 0  # periodic fresh searches of no_path robots (_reexamine_no_path)
+        self.traffic = Traffic(cfg, grid)
 
     # ---- inputs ---------------------------------------------------------------------------------
     def track(self, robot_id: str) -> RobotTrack:
@@ -91,9 +111,7 @@ class Navigator:
         """A new goal: fresh cost field and planner. Raises PlanningError for a goal off the map
         or a ``radius_m`` above ``ccd.max_robot_radius_m``; ``now`` (CCD time) is when the
         robot was last heard of."""
-        cap = self.cfg.ccd.max_robot_radius_m
-        if goal.radius_m is not None and goal.radius_m > cap:
-            raise PlanningError(f"radius_m {goal.radius_m} exceeds the CCD's limit of {cap} m")
+        self._check_radius(goal.radius_m)
         tr = self.track(robot_id)
         if now is not None:
             tr.last_heard_t = now
@@ -108,6 +126,8 @@ class Navigator:
         if goal.radius_m is not None:
             tr.radius_m = goal.radius_m
         tr.goal_xy = (float(gx), float(gy))
+        tr.goal_t = time.time() if now is None else now
+        tr.phase = RobotPhase.MOVING
         tr.cost = CostField(self.grid.shape, self.grid.resolution_m, self.cfg.planner, tr.radius_m)
         tr.cost.update(self.S, self.U, None)
         self._apply_overlays(tr)
@@ -116,6 +136,104 @@ class Navigator:
         tr.plan_path = None
         tr.corridor = None
         tr.dirty = tr.new_goal = True
+        self._others_changed(tr)
+
+    def _check_radius(self, radius_m: float | None) -> None:
+        cap = self.cfg.ccd.max_robot_radius_m
+        if radius_m is not None and radius_m > cap:
+            raise PlanningError(f"radius_m {radius_m} exceeds the CCD's limit of {cap} m")
+
+    # ---- the robot lifecycle (docs/PROTOCOL.md §7) ----------------------------------------------
+    def join(self, robot_id: str, desc: RobotDescription, now: float) -> None:
+        """A robot describes itself: its footprint (capped by ``ccd.max_robot_radius_m``:
+        PlanningError) and speed. A robot with a goal keeps it, planned for the new footprint."""
+        self._check_radius(desc.radius_m)
+        tr = self.track(robot_id)
+        tr.last_heard_t = now
+        tr.max_speed_mps = desc.max_speed_mps
+        if desc.radius_m != tr.radius_m:
+            tr.radius_m = desc.radius_m
+            if tr.goal_xy is not None and tr.cost is not None:
+                tr.cost = CostField(self.grid.shape, self.grid.resolution_m, self.cfg.planner, tr.radius_m)
+                tr.cost.update(self.S, self.U, None)
+                self._apply_overlays(tr)
+                tr.planner = self._fresh_planner(tr)
+                tr.dirty = True
+            self._others_changed(tr)
+
+    def leave(self, robot_id: str) -> bool:
+        """The robot left (its message, its token gone, or silence): it leaves every plan."""
+        if self.robots.pop(robot_id, None) is None:
+            return False
+        self.traffic.forget(robot_id)
+        self._others_changed(None)
+        return True
+
+    def cancel(self, robot_id: str, now: float, map_version: int) -> PathMsg | None:
+        """Drop the robot's goal: it stays known, parked, and is told to stop (``cancelled``)."""
+        tr = self.robots.get(robot_id)
+        if tr is None:
+            return None
+        tr.last_heard_t = now
+        tr.goal_xy = tr.planner = tr.cost = tr.plan = None
+        tr.plan_path = tr.corridor = None
+        tr.phase = RobotPhase.JOINED
+        tr.blocked_by = ()
+        self._others_changed(tr)
+        tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
+        msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
+                      reason=PlanReason.CANCELLED, stamp=now, detail="goal cancelled", ccd_epoch=self.ccd_epoch)
+        tr.last_msg, tr.last_sent_t = msg, now
+        return msg
+
+    def fleet(self) -> list[FleetRobot]:
+        """Every robot as the CCD knows it (``ccd/fleet``, ``ccd/status``)."""
+        out = []
+        for rid in sorted(self.robots):
+            tr = self.robots[rid]
+            out.append(FleetRobot(
+                id=rid, radius_m=tr.radius_m, phase=tr.phase,
+                x=None if tr.pose is None else tr.pose.x, y=None if tr.pose is None else tr.pose.y,
+                goal=tr.goal_xy, max_speed_mps=tr.max_speed_mps,
+                plan_id=tr.plan_id if tr.last_msg is not None else None, blocked_by=list(tr.blocked_by)))
+        return out
+
+    def _set_phase(self, tr: RobotTrack, phase: RobotPhase) -> None:
+        was = tr.parked
+        tr.phase = phase
+        if tr.parked != was:
+            self._others_changed(tr)
+
+    def _check_arrival(self, tr: RobotTrack) -> None:
+        """A robot at its goal is parked: an obstacle for the others until its next goal."""
+        if tr.pose is None or tr.goal_xy is None or tr.parked:
+            return
+        if np.hypot(tr.pose.x - tr.goal_xy[0], tr.pose.y - tr.goal_xy[1]) <= self.cfg.robot.waypoint_tolerance_m:
+            tr.blocked_by = ()
+            self._set_phase(tr, RobotPhase.ARRIVED)
+
+    def avoid_robots(self, tr: RobotTrack, robot_ids: list[str], now: float) -> None:
+        """Deadlock resolution (``traffic``): ``tr`` routes around these robots, which hold it
+        and do not move, for ``fleet.deadlock_after_s``; they become obstacles in its map."""
+        until = now + self.cfg.fleet.deadlock_after_s
+        new = [rid for rid in robot_ids if rid not in tr.avoid]
+        for rid in robot_ids:
+            tr.avoid[rid] = until
+        if new:
+            self._apply_overlays(tr)
+
+    def _expire_avoid(self, tr: RobotTrack, now: float) -> None:
+        gone = [rid for rid, until in tr.avoid.items() if until < now or rid not in self.robots]
+        for rid in gone:
+            del tr.avoid[rid]
+        if gone:
+            self._apply_overlays(tr)
+
+    def _others_changed(self, changed: RobotTrack | None) -> None:
+        """A robot's footprint, parking or presence changed: the others' overlays follow."""
+        for other in self.robots.values():
+            if other is not changed and other.cost is not None:
+                self._apply_overlays(other)
 
     def _fresh_planner(self, tr: RobotTrack) -> IncrementalPlanner:
         """A new D* Lite search to ``tr``'s goal over its current cost field."""
@@ -128,7 +246,9 @@ class Navigator:
         """Answer an impossible goal with an empty ``no_path`` plan (the robot must stop)."""
         tr = self.track(robot_id)
         tr.planner = tr.cost = None
+        tr.goal_xy = None
         tr.plan = NoPath(NoPathDetail.OUTSIDE)
+        self._set_phase(tr, RobotPhase.JOINED)
         msg = self._message(tr, PlanReason.NO_PATH, now, map_version)
         msg.detail = why
         return msg
@@ -160,10 +280,9 @@ class Navigator:
         gone = [rid for rid, tr in self.robots.items() if tr.last_heard_t < limit]
         for rid in gone:
             del self.robots[rid]
+            self.traffic.forget(rid)
         if gone:
-            for other in self.robots.values():
-                if other.cost is not None:
-                    self._apply_overlays(other)
+            self._others_changed(None)
         return gone
 
     def credit_stall(self, stall_s: float) -> None:
@@ -185,10 +304,18 @@ class Navigator:
             self._feed(tr, cost.set_cleared_disc(rc, tr.radius_m), near_path_matters=False)
             body = tr.radius_m + self.cfg.planner.own_body_margin_m
             self._feed(tr, cost.set_own_body(rc, body, self.S), near_path_matters=False)
-        others = [(o.pose, o.radius_m) for o in self.robots.values() if o is not tr and o.pose is not None]
+        # with fleet coordination, a robot on its way is in the others' schedules, not their
+        # maps (else two robots could never swap places); a parked one is an obstacle
+        coordinated = self.cfg.fleet.enabled
+        others = [(o.pose, o.radius_m) for o in self.robots.values()
+                  if o is not tr and o.pose is not None
+                  and (o.parked or not coordinated or o.robot_id in tr.avoid)]
         centers = [raster_position(self.grid, pose.x, pose.y) for pose, _ in others]
+        # the fleet's schedules keep fleet.separation_margin_m (and one raster point, rounding)
+        # more than the radii: a path around a parked robot must too, or it is held for ever
+        pad = self.cfg.fleet.separation_margin_m + self.grid.resolution_m if coordinated else 0.0
         self._feed(tr, cost.set_lethal_discs(np.asarray(centers, dtype=float).reshape(-1, 2),
-                                             [radius for _, radius in others]))
+                                             [radius + pad for _, radius in others]))
 
     def _feed(self, tr: RobotTrack, changed: np.ndarray, *, near_path_matters: bool = True) -> None:
         if changed.size == 0 or tr.planner is None or tr.cost is None:
@@ -253,20 +380,48 @@ class Navigator:
                           reason=PlanReason.NO_PATH, stamp=now, detail=detail, ccd_epoch=self.ccd_epoch)
         tr.last_msg = msg
         tr.last_sent_t = now
+        tr.sent_kind, tr.sent_path = PLAN, None
+        tr.new_plan_t = now
+        return msg
+
+    def plan_message(self, tr: RobotTrack, reason: PlanReason, now: float, map_version: int) -> PathMsg:
+        """A message of the robot's own plan (``traffic``: released from a hold)."""
+        return self._message(tr, reason, now, map_version)
+
+    def hold_message(self, tr: RobotTrack, path_xy: np.ndarray, reason: PlanReason, detail: str,
+                     now: float, map_version: int) -> PathMsg:
+        """A plan that ends short of the goal (``final`` False): a hold or a retreat point."""
+        tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
+        pts = np.asarray(path_xy, dtype=float).reshape(-1, 2)
+        length = float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
+        msg = PathMsg(plan_id=tr.plan_id, map_version=map_version,
+                      waypoints=[(float(x), float(y)) for x, y in pts], cost=length, reason=reason,
+                      stamp=now, detail=detail, ccd_epoch=self.ccd_epoch, final=False)
+        tr.last_msg, tr.last_sent_t = msg, now
+        tr.sent_kind = YIELD if reason == PlanReason.YIELD else HOLD
+        tr.new_plan_t = now
+        tr.sent_path = pts
         return msg
 
     def due(self, now: float, map_version: int) -> list[tuple[str, PathMsg]]:
-        out = []
         pc = self.cfg.planner
         refresh_s = self.cfg.robot.stale_plan_s / 3.0
+        fresh: dict[str, PathMsg] = {}
         for tr in self.robots.values():
+            self._expire_avoid(tr, now)
             self._reexamine_no_path(tr, now)
             if (tr.planner is not None and tr.pose is not None and tr.dirty
                     and now - tr.last_plan_t >= pc.replan_min_interval_s):
                 msg = self._replan(tr, now, map_version)
                 if msg is not None:
-                    out.append((tr.robot_id, msg))
-                    continue
+                    fresh[tr.robot_id] = msg
+            self._check_arrival(tr)
+        if self.cfg.fleet.enabled:
+            fresh = self.traffic.dispatch(self, fresh, now, map_version)
+        out = list(fresh.items())
+        for tr in self.robots.values():
+            if tr.robot_id in fresh:
+                continue
             if tr.last_msg is not None and now - tr.last_sent_t >= refresh_s:
                 m = tr.last_msg.model_copy(update={"stamp": now, "reason": PlanReason.REFRESH})
                 tr.last_sent_t = now
@@ -314,12 +469,14 @@ class Navigator:
             # keep the current plan while it is still passable and not clearly worse
             if not np.isfinite(old_cost):
                 reason = PlanReason.MAP_CHANGED
-            elif new.cost < old_cost * (1.0 - self.cfg.planner.cheaper_fraction):
+            elif (new.cost < old_cost * (1.0 - self.cfg.planner.cheaper_fraction)
+                  and (touched or now - tr.new_plan_t >= self.cfg.planner.cheaper_min_interval_s)):
                 reason = PlanReason.MAP_CHANGED if touched else PlanReason.CHEAPER_PATH
         tr.new_goal = False
         if reason is None:
             return None
         tr.plan = new
+        self._set_phase(tr, RobotPhase.NO_PATH if isinstance(new, NoPath) else RobotPhase.MOVING)
         if isinstance(new, Plan):
             tr.plan_path = new.path_rc
             mask = np.zeros(self.grid.shape, dtype=bool)

@@ -27,7 +27,7 @@ import numpy as np
 from wsn_common.config import ScenarioConfig
 from wsn_common.geometry import Grid
 from wsn_common.io.transport import Transport
-from wsn_common.protocol import MapUpdate
+from wsn_common.protocol import AreaInfo, FleetRobot, MapUpdate
 from wsn_common.regions import DirtyRegion
 
 log = logging.getLogger("ccd_server.service")
@@ -111,6 +111,7 @@ class MapFeed:
         self.guard = TaskGuard(cfg.ccd.task_restart_delay_s)
         self.map_listeners: list[Callable[[DirtyRegion], None]] = []
         self.robot_ids: Callable[[], list[str]] = lambda: []
+        self.fleet_summary: Callable[[], list[FleetRobot]] = lambda: []  # set by the navigation
         self._pending_update = DirtyRegion.none()
         self._pending_listen = DirtyRegion.none()
         self._listen_at = 0.0  # monotonic time the listeners were last told
@@ -163,7 +164,10 @@ class MapFeed:
                 base = msg.map_version
 
     def _status_bytes(self) -> bytes:
-        return self.status().to_bytes()  # type: ignore[attr-defined]  # each subclass's status()
+        status = self.status()  # type: ignore[attr-defined]  # each subclass's status()
+        status.area = AreaInfo.of(self.cfg.area)
+        status.fleet = self.fleet_summary()
+        return status.to_bytes()
 
     def _refresh_status(self) -> bytes:
         """On the loop: compute ``ccd/status`` and keep it as the snapshot."""

@@ -32,7 +32,8 @@ from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError, PlanningError
 from wsn_common.io.inbox import AsyncInbox
 from wsn_common.io.transport import Transport
-from wsn_common.protocol import Goal, Keys, Pose
+from wsn_common.protocol import (FleetState, Goal, GoalCancel, Keys, NoPathDetail, Pose, RobotDescription,
+                                 RobotLeave)
 from wsn_common.regions import DirtyRegion
 
 log = logging.getLogger("ccd_server.nav")
@@ -54,6 +55,23 @@ class GoalArrived:
     payload: bytes
 
 
+@dataclass(frozen=True)
+class LifecycleArrived:
+    """A robot's ``robots/{id}/join``, ``/leave`` or ``/cancel`` sample (``kind`` names which)."""
+
+    kind: str
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True)
+class RobotToken:
+    """A robot's liveliness token ``robots/{id}/alive`` appeared or went away."""
+
+    key: str
+    alive: bool
+
+
 class NavService:
     def __init__(self, cfg: ScenarioConfig, bus: Transport, maps: NavigableMap) -> None:
         """``maps``: a ``MapService`` or a tiled CCD's ``TiledMapService`` (``grid``, ``version``,
@@ -70,6 +88,11 @@ class NavService:
         self._inbox: AsyncInbox | None = None
         self.malformed = 0
         self.stalls_credited_s = 0.0  # loop gaps not counted as robot silence (_loop)
+        self._fleet_pub = None
+        self._fleet_due = True  # publish ccd/fleet at the next tick (a robot joined or left)
+        self._last_fleet_t = -1e18
+        self._tokens: set[str] = set()  # robots whose liveliness token is up
+        self._discs_changed = False
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
@@ -77,8 +100,13 @@ class NavService:
         k = self.keys
         self.bus.subscribe(k.robot_pose_all, lambda key, p: inbox.push(PoseArrived(key, p)))
         self.bus.subscribe(k.robot_goal_all, lambda key, p: inbox.push(GoalArrived(key, p)))
+        for kind, key in (("join", k.robot_join_all), ("leave", k.robot_leave_all), ("cancel", k.robot_cancel_all)):
+            self.bus.subscribe(key, lambda key, p, kind=kind: inbox.push(LifecycleArrived(kind, key, p)))
+        self.bus.liveliness_subscribe(k.robot_alive_all, lambda key, alive: inbox.push(RobotToken(key, alive)))
+        self._fleet_pub = self.bus.publisher(k.ccd_fleet, command=True, json_payload=True)
         self.maps.map_listeners.append(self._on_map)
         self.maps.robot_ids = lambda: sorted(self.nav.robots)
+        self.maps.fleet_summary = self.nav.fleet
         self._task = self.guard.supervise("nav", self._loop)
 
     async def stop(self) -> None:
@@ -95,10 +123,10 @@ class NavService:
         self._dirty = self._dirty.union(dirty)
 
     def _on_messages(self, items: list) -> None:
-        poses_changed = False
+        self._discs_changed = False
         now = time.time()
         for msg in items:
-            kind = "pose" if isinstance(msg, PoseArrived) else "goal"
+            kind = {PoseArrived: "pose", GoalArrived: "goal"}.get(type(msg)) or getattr(msg, "kind", "alive")
             try:
                 rid = self.keys.robot_of(msg.key)
             except MessageError as err:
@@ -107,38 +135,110 @@ class NavService:
                 continue
             try:
                 if isinstance(msg, PoseArrived):
-                    pose = Pose.from_bytes(msg.payload)
-                    why = self.nav.pose_refusal(pose, now)
-                    if why is not None:
-                        self.guard.count_refused("pose", why)
-                        log.debug("robot %s: pose refused (%s)", rid, why)
-                        continue
-                    self.nav.set_pose(rid, pose, now)
-                    poses_changed = True
+                    self._on_pose(rid, Pose.from_bytes(msg.payload), now)
+                elif isinstance(msg, GoalArrived):
+                    self._on_goal(rid, msg.payload, now)
+                elif isinstance(msg, RobotToken):
+                    self._on_token(rid, msg.alive)
                 else:
-                    goal = Goal.from_bytes(msg.payload)
-                    self._sync_map()
-                    try:
-                        self.nav.set_goal(rid, goal, now)
-                    except PlanningError as err:  # a well-formed goal we cannot plan to: say so
-                        self.guard.count_refused("goal", "refused")
-                        log.warning("robot %s: goal refused: %s", rid, err)
-                        refusal = self.nav.refuse_goal(rid, str(err), now, self.maps.version)
-                        self._publisher(rid).put(refusal.to_bytes())
-                        continue
-                    log.info("robot %s: new goal %s", rid, self.nav.robots[rid].goal_xy)
+                    self._on_lifecycle(rid, msg, now)
             except (MessageError, ValueError) as err:
                 self.malformed += 1
                 self.guard.count_malformed(kind)
                 log.warning("ignored a %s on %s: %s", type(msg).__name__, msg.key, err)
-        if poses_changed:
+        if self._discs_changed:
             self.maps.set_robot_discs(self.nav.robot_discs())
+
+    def _on_pose(self, rid: str, pose: Pose, now: float) -> None:
+        why = self.nav.pose_refusal(pose, now)
+        if why is not None:
+            self.guard.count_refused("pose", why)
+            log.debug("robot %s: pose refused (%s)", rid, why)
+            return
+        if rid not in self.nav.robots:
+            self._fleet_due = True
+            log.info("robot %s: first pose (%.3f, %.3f)", rid, pose.x, pose.y)
+        self.nav.set_pose(rid, pose, now)
+        self._discs_changed = True
+
+    def _on_goal(self, rid: str, payload: bytes, now: float) -> None:
+        """A goal, answered: a plan, or a ``no_path`` saying why not, also for a malformed goal
+        (so a client does not re-send it for ever)."""
+        try:
+            goal = Goal.from_bytes(payload)
+        except MessageError as err:
+            self.malformed += 1
+            self.guard.count_malformed("goal")
+            log.warning("robot %s: malformed goal: %s", rid, err)
+            self._refuse(rid, f"{NoPathDetail.BAD_GOAL}: {err}", now)
+            return
+        self._sync_map()
+        try:
+            self.nav.set_goal(rid, goal, now)
+        except PlanningError as err:  # a well-formed goal we cannot plan to: say so
+            self.guard.count_refused("goal", "radius_too_large" if "radius_m" in str(err) else "refused")
+            log.warning("robot %s: goal refused: %s", rid, err)
+            self._refuse(rid, str(err), now)
+            return
+        self._fleet_due = self._discs_changed = True
+        log.info("robot %s: new goal %s", rid, self.nav.robots[rid].goal_xy)
+
+    def _refuse(self, rid: str, why: str, now: float) -> None:
+        refusal = self.nav.refuse_goal(rid, why, now, self.maps.version)
+        self._publisher(rid).put(refusal.to_bytes())
+
+    def _on_token(self, rid: str, alive: bool) -> None:
+        if alive:
+            self._tokens.add(rid)
+            return
+        if rid in self._tokens:
+            self._tokens.discard(rid)
+            self._leave(rid, "its liveliness token went away")
+
+    def _on_lifecycle(self, rid: str, msg: LifecycleArrived, now: float) -> None:
+        if msg.kind == "join":
+            desc = RobotDescription.from_bytes(msg.payload)
+            try:
+                self.nav.join(rid, desc, now)
+            except PlanningError as err:
+                self.guard.count_refused("join", "radius_too_large")
+                log.warning("robot %s: join refused: %s", rid, err)
+                self._refuse(rid, str(err), now)
+                return
+            self._fleet_due = self._discs_changed = True
+            log.info("robot %s: joined (radius %.3f m)", rid, desc.radius_m)
+        elif msg.kind == "leave":
+            leave = RobotLeave.from_bytes(msg.payload)
+            self._leave(rid, leave.reason or "it left")
+        else:
+            GoalCancel.from_bytes(msg.payload)
+            reply = self.nav.cancel(rid, now, self.maps.version)
+            if reply is not None:
+                self._publisher(rid).put(reply.to_bytes())
+                self._fleet_due = self._discs_changed = True
+                log.info("robot %s: goal cancelled", rid)
+
+    def _leave(self, rid: str, why: str) -> None:
+        if self.nav.leave(rid):
+            self._fleet_due = self._discs_changed = True
+            log.info("robot %s left: %s", rid, why)
 
     def _sync_map(self) -> None:
         region, self._dirty = self._dirty, DirtyRegion.none()
         if not region.is_empty:
             sets = self.maps.sets(region)
             self.nav.map_changed(region, sets.S, sets.U)
+
+    def _publish_fleet(self, now: float) -> None:
+        """``ccd/fleet``: at once when a robot joined or left, else every ``fleet.publish_interval_s``."""
+        if self._fleet_pub is None:
+            return
+        if not self._fleet_due and now - self._last_fleet_t < self.cfg.fleet.publish_interval_s:
+            return
+        self._fleet_due = False
+        self._last_fleet_t = now
+        msg = FleetState(robots=self.nav.fleet(), stamp=now, ccd_epoch=self.maps.ccd_epoch)
+        self._fleet_pub.put(msg.to_bytes())
 
     def _publisher(self, rid: str):
         if rid not in self._pubs:
@@ -163,6 +263,8 @@ class NavService:
                 log.warning("robots %s went silent for %.1f s: they leave the plans", gone,
                             self.cfg.ccd.robot_timeout_s)
                 self.maps.set_robot_discs(self.nav.robot_discs())
+                self._fleet_due = True
+            self._publish_fleet(now)
             for rid, msg in self.nav.due(now, self.maps.version):
                 self._publisher(rid).put(msg.to_bytes())
                 if msg.reason != "refresh":
