@@ -13,7 +13,7 @@ BENCH_STAMP := $(VENV)/.installed-bench
 OUT := out
 STATIC_SCENARIOS := paper_static paper_static_literal
 
-.PHONY: demo test bench venv clean figures publish-figures publish-bench chaos
+.PHONY: demo demo-fleet test bench venv clean figures publish-figures publish-bench chaos
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,12 @@ venv: $(STAMP)
 # make demo SECURE=1: the same demo over TLS with access control (a temporary identity folder)
 demo: $(STAMP)
 	$(PY) -m ccd_server.tools.demo --config configs/paper_dynamic.toml --out $(OUT)/demo $(if $(SECURE),--secure)
+
+# the live fleet demo: ROBOTS robots crossing configs/fleet.toml, real processes -> out/fleet (~2.5 min)
+ROBOTS ?= 10
+FLEET_SEED ?= 0
+demo-fleet: $(STAMP)
+	$(PY) -m ccd_server.tools.fleet_demo --config configs/fleet.toml --robots $(ROBOTS) --seed $(FLEET_SEED) --out $(OUT)/fleet
 
 test: $(STAMP)
 	.ci/ensure_chromium

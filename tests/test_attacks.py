@@ -469,7 +469,9 @@ def test_e2e_every_attack_at_once_the_robot_arrives_and_the_map_stays_true(tmp_p
     d = {k: after8["rejected_reasons"].get(k, 0) - before8["rejected_reasons"].get(k, 0)
          for k in ("bad_stamp", "stale_stamp")}
     assert d == {"bad_stamp": 20, "stale_stamp": 20}, d  # the forged ones (a CCD hiccup may add real stale ones)
-    assert refused.get("sensors:empty") == 1 and refused.get("sensors:no_token") == 1
+    at_start = warm["messages_refused"]  # a real node's announcement may beat its token at start-up
+    assert refused.get("sensors:empty") == 1
+    assert refused.get("sensors:no_token", 0) - at_start.get("sensors:no_token", 0) == 1, (refused, at_start)
     assert refused.get("goal:bad_robot_id") == 1 and refused.get("goal:radius_too_large") == 1
     assert final["sensors_alive"] == 1600 and final["nodes_alive"] == 2
     assert final["task_restarts"] == {} and "fake" not in final["robots"]

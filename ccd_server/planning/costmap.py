@@ -191,6 +191,12 @@ class CostField:
         return _read_only(self._others)
 
     @property
+    def map_free(self) -> np.ndarray:
+        """Where the robot's centre may be by the map and the other robots alone: not lethal,
+        and without the clearing of its own footprint (``set_cleared_disc``), bool, new array."""
+        return ~(self._base | self._others)
+
+    @property
     def body_mask(self) -> np.ndarray:
         """Map points treated as this robot's own body (see ``set_own_body``), read-only view."""
         return _read_only(self._body)

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ccd_server.planning.costmap import CostField, raster_position
-from ccd_server.planning.traffic import HOLD, PLAN, YIELD, Traffic
+from ccd_server.planning.traffic import HOLD, PLAN, YIELD, Traffic, remaining_polyline
 from wsn_common.config import ScenarioConfig
 from wsn_common.discs import dilate_disc, disc_offsets
 from wsn_common.errors import PlanningError
@@ -212,6 +212,16 @@ class Navigator:
             tr.blocked_by = ()
             self._set_phase(tr, RobotPhase.ARRIVED)
 
+    def off_plan(self, tr: RobotTrack) -> bool:
+        """Whether the robot stands farther than half its radius (at least two raster points)
+        from its plan's raster path: it left it (a retreat), and the straight line back to it
+        may cross an obstacle."""
+        if tr.pose is None or tr.plan_path is None or len(tr.plan_path) == 0:
+            return False
+        r, c = self.grid.point_index(tr.pose.x, tr.pose.y)
+        d_pts = float(np.hypot(tr.plan_path[:, 0] - r, tr.plan_path[:, 1] - c).min())
+        return d_pts * self.grid.resolution_m > max(0.5 * tr.radius_m, 2 * self.grid.resolution_m)
+
     def avoid_robots(self, tr: RobotTrack, robot_ids: list[str], now: float) -> None:
         """Deadlock resolution (``traffic``): ``tr`` routes around these robots, which hold it
         and do not move, for ``fleet.deadlock_after_s``; they become obstacles in its map."""
@@ -269,8 +279,13 @@ class Navigator:
         tr.pose = pose
         if now is not None:
             tr.last_heard_t = now
+        if tr.cost is not None:
+            self._apply_overlays(tr)
+        # the others' maps hold this robot only when it is parked (or fleet coordination is
+        # off, or they route around it): else its moving pose changes nothing of theirs
+        seen = tr.parked or not self.cfg.fleet.enabled
         for other in self.robots.values():
-            if other.cost is not None:
+            if other is not tr and other.cost is not None and (seen or robot_id in other.avoid):
                 self._apply_overlays(other)
 
     def expire(self, now: float) -> list[str]:
@@ -367,11 +382,14 @@ class Navigator:
         tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
         plan = tr.plan
         if isinstance(plan, Plan):
-            wps = [tuple(map(float, p)) for p in rc_to_xy(self.grid, plan.waypoints_rc)]
-            if tr.pose is not None and wps:
-                wps[0] = (float(tr.pose.x), float(tr.pose.y))
-            if tr.goal_xy is not None and wps:
-                wps[-1] = tr.goal_xy
+            pts = rc_to_xy(self.grid, plan.waypoints_rc)
+            if tr.goal_xy is not None and len(pts):
+                pts[-1] = tr.goal_xy
+            if tr.pose is not None and len(pts):
+                # what is left of it from where the robot is now (it may have driven on since
+                # the plan was made, e.g. while the fleet held it)
+                pts = remaining_polyline(pts, (float(tr.pose.x), float(tr.pose.y)))
+            wps = [(float(x), float(y)) for x, y in pts]
             msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=wps,
                           cost=float(plan.cost), reason=reason, stamp=now, ccd_epoch=self.ccd_epoch)
         else:
@@ -472,6 +490,8 @@ class Navigator:
             elif (new.cost < old_cost * (1.0 - self.cfg.planner.cheaper_fraction)
                   and (touched or now - tr.new_plan_t >= self.cfg.planner.cheaper_min_interval_s)):
                 reason = PlanReason.MAP_CHANGED if touched else PlanReason.CHEAPER_PATH
+        if reason is None and isinstance(new, Plan) and self.off_plan(tr):
+            reason = PlanReason.MAP_CHANGED  # e.g. back from a retreat: the old plan is behind a wall
         tr.new_goal = False
         if reason is None:
             return None

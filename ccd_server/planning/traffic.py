@@ -81,7 +81,9 @@ class Traffic:
                 continue
             xy = (float(tr.pose.x), float(tr.pose.y))
             path = None
-            if not tr.parked and isinstance(tr.plan, Plan) and tr.goal_xy is not None:
+            if nav.off_plan(tr):
+                tr.dirty = True  # replanned from where it stands at the next repair
+            elif not tr.parked and isinstance(tr.plan, Plan) and tr.goal_xy is not None:
                 pts = rc_to_xy(self.grid, tr.plan.waypoints_rc)
                 pts[-1] = tr.goal_xy
                 path = remaining_polyline(pts, xy)
@@ -101,9 +103,12 @@ class Traffic:
         members = self._members(nav)
 
         def free_mask(robot_id: str) -> tuple[np.ndarray, Grid]:
-            cost = nav.robots[robot_id].cost
-            assert cost is not None, "only a robot with a plan yields"
-            return ~cost.lethal, self.grid
+            tr = nav.robots[robot_id]
+            assert tr.cost is not None and tr.pose is not None, "only a robot with a plan yields"
+            # not ~lethal: that clears the robot's own footprint, walls within it included
+            free = tr.cost.map_free.copy()
+            free[self.grid.point_index(tr.pose.x, tr.pose.y)] = True  # the search starts here
+            return free, self.grid
 
         self.clearances = self.coordinator.coordinate(members, now, free_mask)
         out = dict(fresh)
@@ -135,9 +140,16 @@ class Traffic:
         far: at once), or forward by at least ``fleet.hold_advance_m``."""
         if tr.sent_path is None or tr.pose is None or len(path_xy) == 0:
             return True
+        if tr.sent_kind == YIELD:  # retreat targets are kept steady: one that moved counts
+            return bool(np.hypot(*(np.asarray(path_xy[-1]) - tr.sent_path[-1])) > 0.01)
+        if len(path_xy) == 1 and len(tr.sent_path) == 1:
+            return False  # "stay where you are" again: the robot is already stopping
         new_end, old_end = np.asarray(path_xy[-1], dtype=float), np.asarray(tr.sent_path[-1], dtype=float)
         here = np.asarray((tr.pose.x, tr.pose.y))
-        if np.hypot(*(new_end - here)) < np.hypot(*(old_end - here)) - 0.02:
+        # back by more than one schedule step (the reservations' resolution; their margin,
+        # fleet.separation_margin_m, covers a hold one step too far)
+        step_m = (tr.max_speed_mps or self.cfg.robot.max_speed_mps) * self.cfg.fleet.step_s
+        if np.hypot(*(new_end - here)) < np.hypot(*(old_end - here)) - step_m:
             return True
         return bool(np.hypot(*(new_end - old_end)) >= self.cfg.fleet.hold_advance_m)
 
@@ -169,6 +181,11 @@ class Traffic:
         path[0] = here
         fc = self.cfg.fleet
         cut = guard_path(here, path, tr.radius_m, others, fc.guard_margin_m, fc.guard_lookahead_m)
+        if len(cut) == 1 and any(np.hypot(here[0] - o[0], here[1] - o[1]) < tr.radius_m + r + fc.guard_margin_m
+                                 for o, r in others):
+            # already within the margin of a robot (lag): it may move on as long as it never
+            # touches one; else the guard and the schedule would hold both robots for ever
+            cut = guard_path(here, path, tr.radius_m, others, 0.0, fc.guard_lookahead_m)
         if len(cut) == len(path) and np.allclose(cut[-1], path[-1]):
             return msg
         self.guard_cuts += 1
