@@ -17,13 +17,6 @@ pytestmark = pytest.mark.e2e
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: Violations the soak still finds on this tree, each with a cause outside what it measures:
-#: robot_contact (two robots on crossing fresh plans pass closer than the sum of their radii:
-#: the CCD plans robots one by one, issue 10's fleet coordination is missing) and no_arrival
-#: (after a CCD restart a standing robot can stay boxed in by evidence of its own echoes that
-#: the echo filter holds). Every other invariant must hold.
-KNOWN_OPEN = {"robot_contact", "no_arrival"}
-
 
 def test_short_soak_runs_reports_and_keeps_the_invariants(tmp_path):
     out = tmp_path / "chaos"
@@ -46,8 +39,5 @@ def test_short_soak_runs_reports_and_keeps_the_invariants(tmp_path):
         {"violations": rep["violations"][:10], "fault_log": rep["fault_log"], "last_plan": rep["last_plan"],
          "goals": rep["goals"],
          "last_poses": rep["last_poses"]}, indent=1)
-    unexplained = set(rep["violations_by_kind"]) - KNOWN_OPEN
-    assert not unexplained, evidence
-    if rep["violations_by_kind"]:
-        # the two violations issue 12 leaves open (see KNOWN_OPEN); any other kind fails above
-        pytest.xfail(f"known open violations {rep['violations_by_kind']}: {evidence[:2000]}")
+    # every invariant holds, robot_contact and no_arrival included (fleet coordination, issue 10)
+    assert not rep["violations_by_kind"], evidence

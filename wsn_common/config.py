@@ -385,7 +385,7 @@ class CcdConfig(_Model):
         0.02, gt=0, description="the loop applies readings in steps of about this long (sized from the "
                                 "measured rate, at most max_readings_per_step), then yields")
     max_backlog_age_s: float = Field(
-        0.2, gt=0, description="readings queued longer than this are shed (counted as dropped): under a "
+        0.1, gt=0, description="readings queued longer than this are shed (counted as dropped): under a "
                                "flood fresh readings, liveliness, status and plans come first")
     map_notify_interval_s: float = Field(
         0.05, ge=0, description="map changes reach the navigation at most this often (accumulated in "
