@@ -78,3 +78,28 @@ async def query(bus: MemoryBus, key: str, timeout_s: float = 3.0) -> bytes:
     replies = await asyncio.get_running_loop().run_in_executor(None, bus.get, key, timeout_s)
     assert replies, f"no reply from {key}"
     return replies[0][1]
+
+
+async def free_map_ccd(cfg: ScenarioConfig, network: MemoryNetwork):
+    """A whole-map CCD with navigation over ``network``, its map warm and free everywhere (one
+    played node whose ten rounds see no echo): ``(maps, nav)``; stop both when done."""
+    import time
+
+    from ccd_server.service.map_service import MapService
+    from ccd_server.service.nav_service import NavService
+    from conftest import wait_for
+
+    maps = MapService(cfg, network.bus())
+    await maps.start()
+    nav = NavService(cfg, maps.bus, maps)
+    await nav.start()
+    node = PlayedNode(cfg, network)
+    node.start()
+    n = len(node.positions)
+    await wait_for(lambda: maps.status().sensors_alive == n, what="placements accepted")
+    now = time.time()
+    for k in range(10):  # no echo anywhere: the whole area is seen free
+        node.put(node.round(now + 0.05 * k, range_m=np.nan))
+    network.settle()
+    await wait_for(lambda: maps.status().readings_applied == 10 * n, what="map warm-up")
+    return maps, nav

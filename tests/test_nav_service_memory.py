@@ -7,13 +7,11 @@ import time
 import numpy as np
 import pytest
 
-from ccd_server.service.map_service import MapService
-from ccd_server.service.nav_service import NavService
 from wsn_common.io.memory_bus import MemoryNetwork
 from wsn_common.protocol import Goal, Keys, PathMsg, Pose
 
 from conftest import wait_for
-from memory_ccd import PlayedNode
+from memory_ccd import free_map_ccd
 from test_map_service import small_cfg
 
 KEYS = Keys()
@@ -23,18 +21,7 @@ KEYS = Keys()
 async def ccd():
     network = MemoryNetwork()
     cfg = small_cfg()
-    maps = MapService(cfg, network.bus())
-    await maps.start()
-    nav = NavService(cfg, maps.bus, maps)
-    await nav.start()
-    node = PlayedNode(cfg, network)
-    node.start()
-    await wait_for(lambda: maps.status().sensors_alive == 64, what="placements accepted")
-    now = time.time()
-    for k in range(10):  # no echo anywhere: the whole area is seen free
-        node.put(node.round(now + 0.05 * k, range_m=np.nan))
-    network.settle()
-    await wait_for(lambda: maps.status().readings_applied == 640, what="map warm-up")
+    maps, nav = await free_map_ccd(cfg, network)
     robot = network.bus()
     plans: list[PathMsg] = []
     robot.subscribe(KEYS.robot_path("r1"), lambda key, p: plans.append(PathMsg.from_bytes(p)))
