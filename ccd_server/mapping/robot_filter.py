@@ -59,7 +59,8 @@ def robot_echo_range(
     sx, sy = sensors.x_m[index], sensors.y_m[index]
     reach = sensors.max_range_m[index]
     for cx, cy, r in np.asarray(discs, dtype=np.float64).reshape(-1, 3):
-        near = np.flatnonzero(echo & (np.hypot(sx - cx, sy - cy) <= reach + r + margin_m))
+        to_centre = np.hypot(sx - cx, sy - cy)
+        near = np.flatnonzero(echo & (to_centre <= reach + r + margin_m))
         if near.size == 0:
             continue
         i = index[near]
@@ -67,9 +68,8 @@ def robot_echo_range(
                                      sensors.aperture_rad[i], sensors.max_range_m[i], cx, cy, r)
         # the echo is at or inside the declared disc: from its near surface (less the margin)
         # to its centre (a smaller real body than declared echoes from inside the disc)
-        centre = np.hypot(sensors.x_m[i] - cx, sensors.y_m[i] - cy)
         r_near = ranges[near]
         hit = (np.isfinite(expected) & (r_near >= expected - margin_m)
-               & (r_near <= np.maximum(expected, centre) + margin_m))
+               & (r_near <= np.maximum(expected, to_centre[near]) + margin_m))
         explained[near[hit]] = np.fmin(explained[near[hit]], expected[hit])
     return explained

@@ -128,15 +128,19 @@ class Navigator:
         tr.goal_xy = (float(gx), float(gy))
         tr.goal_t = time.time() if now is None else now
         tr.phase = RobotPhase.MOVING
-        tr.cost = CostField(self.grid.shape, self.grid.resolution_m, self.cfg.planner, tr.radius_m)
-        tr.cost.update(self.S, self.U, None)
-        self._apply_overlays(tr)
-        tr.planner = self._fresh_planner(tr)
+        self._plan_afresh(tr)
         tr.plan = None
         tr.plan_path = None
         tr.corridor = None
         tr.dirty = tr.new_goal = True
         self._others_changed(tr)
+
+    def _plan_afresh(self, tr: RobotTrack) -> None:
+        """A cost field for the robot's footprint on the current map, and a new search to its goal."""
+        tr.cost = CostField(self.grid.shape, self.grid.resolution_m, self.cfg.planner, tr.radius_m)
+        tr.cost.update(self.S, self.U, None)
+        self._apply_overlays(tr)
+        tr.planner = self._fresh_planner(tr)
 
     def _check_radius(self, radius_m: float | None) -> None:
         cap = self.cfg.ccd.max_robot_radius_m
@@ -154,10 +158,7 @@ class Navigator:
         if desc.radius_m != tr.radius_m:
             tr.radius_m = desc.radius_m
             if tr.goal_xy is not None and tr.cost is not None:
-                tr.cost = CostField(self.grid.shape, self.grid.resolution_m, self.cfg.planner, tr.radius_m)
-                tr.cost.update(self.S, self.U, None)
-                self._apply_overlays(tr)
-                tr.planner = self._fresh_planner(tr)
+                self._plan_afresh(tr)
                 tr.dirty = True
             self._others_changed(tr)
 
@@ -177,14 +178,10 @@ class Navigator:
         tr.last_heard_t = now
         tr.goal_xy = tr.planner = tr.cost = tr.plan = None
         tr.plan_path = tr.corridor = None
-        tr.phase = RobotPhase.JOINED
         tr.blocked_by = ()
-        self._others_changed(tr)
-        tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
-        msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
-                      reason=PlanReason.CANCELLED, stamp=now, detail="goal cancelled", ccd_epoch=self.ccd_epoch)
-        tr.last_msg, tr.last_sent_t = msg, now
-        return msg
+        self._set_phase(tr, RobotPhase.JOINED)
+        return self._issue(tr, now, PLAN, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
+                           reason=PlanReason.CANCELLED, detail="goal cancelled")
 
     def fleet(self) -> list[FleetRobot]:
         """Every robot as the CCD knows it (``ccd/fleet``, ``ccd/status``)."""
@@ -279,8 +276,7 @@ class Navigator:
         tr.pose = pose
         if now is not None:
             tr.last_heard_t = now
-        if tr.cost is not None:
-            self._apply_overlays(tr)
+        self._apply_overlays(tr)
         # the others' maps hold this robot only when it is parked (or fleet coordination is
         # off, or they route around it): else its moving pose changes nothing of theirs
         seen = tr.parked or not self.cfg.fleet.enabled
@@ -378,8 +374,17 @@ class Navigator:
         return bool(np.any((s < pc.safe_threshold - pc.block_hysteresis) & ~body))
 
     # ---- outputs --------------------------------------------------------------------------------
-    def _message(self, tr: RobotTrack, reason: PlanReason, now: float, map_version: int) -> PathMsg:
+    def _issue(self, tr: RobotTrack, now: float, kind: str, sent_path: np.ndarray | None = None,
+               **fields) -> PathMsg:
+        """A new plan message for ``tr`` (a new ``plan_id``), recorded as what it was last sent
+        (``kind``: traffic.PLAN, HOLD or YIELD) for the keep-alives and the fleet layer."""
         tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
+        msg = PathMsg(plan_id=tr.plan_id, stamp=now, ccd_epoch=self.ccd_epoch, **fields)
+        tr.last_msg, tr.last_sent_t, tr.new_plan_t = msg, now, now
+        tr.sent_kind, tr.sent_path = kind, sent_path
+        return msg
+
+    def _message(self, tr: RobotTrack, reason: PlanReason, now: float, map_version: int) -> PathMsg:
         plan = tr.plan
         if isinstance(plan, Plan):
             pts = rc_to_xy(self.grid, plan.waypoints_rc)
@@ -390,17 +395,11 @@ class Navigator:
                 # the plan was made, e.g. while the fleet held it)
                 pts = remaining_polyline(pts, (float(tr.pose.x), float(tr.pose.y)))
             wps = [(float(x), float(y)) for x, y in pts]
-            msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=wps,
-                          cost=float(plan.cost), reason=reason, stamp=now, ccd_epoch=self.ccd_epoch)
-        else:
-            detail = plan.reason if isinstance(plan, NoPath) else NoPathDetail.NO_PLAN
-            msg = PathMsg(plan_id=tr.plan_id, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
-                          reason=PlanReason.NO_PATH, stamp=now, detail=detail, ccd_epoch=self.ccd_epoch)
-        tr.last_msg = msg
-        tr.last_sent_t = now
-        tr.sent_kind, tr.sent_path = PLAN, None
-        tr.new_plan_t = now
-        return msg
+            return self._issue(tr, now, PLAN, map_version=map_version, waypoints=wps, cost=float(plan.cost),
+                               reason=reason)
+        detail = plan.reason if isinstance(plan, NoPath) else NoPathDetail.NO_PLAN
+        return self._issue(tr, now, PLAN, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
+                           reason=PlanReason.NO_PATH, detail=detail)
 
     def plan_message(self, tr: RobotTrack, reason: PlanReason, now: float, map_version: int) -> PathMsg:
         """A message of the robot's own plan (``traffic``: released from a hold)."""
@@ -409,17 +408,11 @@ class Navigator:
     def hold_message(self, tr: RobotTrack, path_xy: np.ndarray, reason: PlanReason, detail: str,
                      now: float, map_version: int) -> PathMsg:
         """A plan that ends short of the goal (``final`` False): a hold or a retreat point."""
-        tr.plan_id = max(tr.plan_id + 1, int(time.time() * 1000))
         pts = np.asarray(path_xy, dtype=float).reshape(-1, 2)
         length = float(np.hypot(*np.diff(pts, axis=0).T).sum()) if len(pts) > 1 else 0.0
-        msg = PathMsg(plan_id=tr.plan_id, map_version=map_version,
-                      waypoints=[(float(x), float(y)) for x, y in pts], cost=length, reason=reason,
-                      stamp=now, detail=detail, ccd_epoch=self.ccd_epoch, final=False)
-        tr.last_msg, tr.last_sent_t = msg, now
-        tr.sent_kind = YIELD if reason == PlanReason.YIELD else HOLD
-        tr.new_plan_t = now
-        tr.sent_path = pts
-        return msg
+        return self._issue(tr, now, YIELD if reason == PlanReason.YIELD else HOLD, pts, map_version=map_version,
+                           waypoints=[(float(x), float(y)) for x, y in pts], cost=length, reason=reason,
+                           detail=detail, final=False)
 
     def due(self, now: float, map_version: int) -> list[tuple[str, PathMsg]]:
         pc = self.cfg.planner

@@ -45,6 +45,7 @@ class PoseArrived:
 
     key: str
     payload: bytes
+    kind: str = "pose"
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,7 @@ class GoalArrived:
 
     key: str
     payload: bytes
+    kind: str = "goal"
 
 
 @dataclass(frozen=True)
@@ -70,6 +72,7 @@ class RobotToken:
 
     key: str
     alive: bool
+    kind: str = "alive"
 
 
 class NavService:
@@ -126,7 +129,7 @@ class NavService:
         self._discs_changed = False
         now = time.time()
         for msg in items:
-            kind = {PoseArrived: "pose", GoalArrived: "goal"}.get(type(msg)) or getattr(msg, "kind", "alive")
+            kind = msg.kind  # the key class it is counted under
             try:
                 rid = self.keys.robot_of(msg.key)
             except MessageError as err:
