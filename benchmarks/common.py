@@ -191,10 +191,13 @@ class Processes:
         self._children = Supervisor(stop_grace_s=stop_grace_s, kind="benchmark process")
         self._count = 0
 
-    def start(self, args: list[str], log_path: Path) -> _ChildHandle:
+    def start(self, args: list[str], log_path: Path, cpus: set[int] | None = None) -> _ChildHandle:
+        """``cpus``: run the child on these cores only (``taskset``, which execs: the pid is the
+        child's), e.g. to keep load generators off the cores of the process measured."""
         name = f"{self._count}:{args[0]}"
         self._count += 1
-        self._children.start(name, [sys.executable, "-m", *args], log_path=log_path, cwd=ROOT)
+        pin = ["taskset", "-c", ",".join(str(c) for c in sorted(cpus))] if cpus else []
+        self._children.start(name, [*pin, sys.executable, "-m", *args], log_path=log_path, cwd=ROOT)
         return _ChildHandle(self._children, name)
 
     def stop(self) -> None:

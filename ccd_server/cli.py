@@ -23,6 +23,7 @@ import os
 import re
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -98,6 +99,9 @@ async def _serve(cfg, args) -> int:
     listen, connect = spec.listen, spec.connect
     tiles = args.tiles or cfg.ccd.tiles
     layout = TileLayout.of(Grid.from_config(cfg.area), tiles) if tiles else None
+    if cfg.planner.map.kind != "fuzzy" and (layout is not None or args.no_baselines):
+        raise ConfigError(f"planner.map.kind = {cfg.planner.map.kind!r} needs the log-odds grid: not with --tiles "
+                          "or --no-baselines")
     stop = _stop_on_signals()
     if layout is not None:
         listen = [concrete_endpoint(ep) for ep in listen]  # the workers connect to it
@@ -160,6 +164,15 @@ async def _serve(cfg, args) -> int:
     return 0
 
 
+def _exit_if_orphaned_before(started: threading.Event, parent_pid: int, interval_s: float, tile_id: str) -> None:
+    """While a worker builds its tile (the event loop blocked, signals waiting for it), end the
+    process at once if its coordinator is gone: a killed CCD must not leave workers behind."""
+    while not started.wait(interval_s):
+        if os.getppid() != parent_pid:
+            log.warning("tile worker %s: the coordinator is gone while starting, exiting", tile_id)
+            os._exit(1)
+
+
 async def _serve_tile(cfg, args) -> int:
     from wsn_common.io.zenoh_bus import Bus
     from ccd_server.service.tile_worker import TileWorkerService
@@ -172,10 +185,15 @@ async def _serve_tile(cfg, args) -> int:
     spec = session_spec(cfg, args, CCD_IDENTITY, client_of_ccd=True)
     stop = _stop_on_signals()
     bus = spec.open(cfg.network)  # first: a bad endpoint fails fast
+    started = threading.Event()
+    if args.parent_pid is not None:  # the loop's own watch below starts only after the build
+        threading.Thread(target=_exit_if_orphaned_before, daemon=True, name="parent-watch",
+                         args=(started, args.parent_pid, cfg.ccd.worker_watch_interval_s, tile.id)).start()
     try:
         compile_kernels(cfg)
-        maps = TileWorkerService(cfg, bus, tile)
+        maps = TileWorkerService(cfg, bus, tile)  # seconds of CPU (cones); minutes on a loaded machine
         await maps.start()
+        started.set()
         log.info("tile worker %s running", tile.id)
         while not stop.is_set():
             try:
@@ -216,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     from ccd_server.tools.secure_init import register as register_secure
 
     register_secure(sub)  # ccd-server secure init: CA, identities, Zenoh configs (tools/secure_init.py)
+    from ccd_server.tools.experiment2_report import register as register_experiment2
+
+    register_experiment2(sub)  # ccd-server experiment2: the second experiment as statistics
     r = add_command(sub, "run", "run the live CCD service")
     add_common_options(r)
     r.add_argument("--no-nav", action="store_true", help="map only, no robot navigation")

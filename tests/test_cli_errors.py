@@ -276,7 +276,7 @@ def help_text(main, argv, capsys) -> str:
 
 
 MAINS = {"ccd-server": ccd_cli.main, "sensor-nodes": nodes_cli.main, "robot-client": robot_cli.main}
-SUBCOMMANDS = {"ccd-server": ["build-map", "run", "tile-worker"], "sensor-nodes": ["run", "world"],
+SUBCOMMANDS = {"ccd-server": ["build-map", "run", "tile-worker", "calibrate", "experiment2"], "sensor-nodes": ["run", "world"],
                "robot-client": ["run"]}
 
 

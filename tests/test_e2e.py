@@ -159,8 +159,8 @@ def test_tiled_ccd_cli_stitches_across_the_border_and_restarts_a_killed_worker(t
         free = m["S"][r - 12:r + 13, c - 12:c + 12][m["truth"][r - 12:r + 13, c - 12:c + 12] == 0]
         assert (free >= 0).all() and m["S"].shape == grid.shape
         # SIGKILL the right tile's worker: its tile goes indeterminate, the pool restarts it
-        workers = subprocess.run(["pgrep", "-f", "tile-worker.*--tile r0c1"], capture_output=True,
-                                 text=True).stdout.split()
+        workers = subprocess.run(["pgrep", "-P", str(procs[0].pid), "-f", "tile-worker.*--tile r0c1"],
+                                 capture_output=True, text=True).stdout.split()  # this CCD's only
         assert len(workers) == 1, workers
         os.kill(int(workers[0]), signal.SIGKILL)
         t_kill = time.monotonic()

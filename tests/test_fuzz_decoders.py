@@ -26,11 +26,11 @@ from wsn_common.protocol import (
     SensorAnnouncement,
     SensorInfo,
     decode_readings,
-    decode_tile_sums,
     encode_readings,
-    encode_tile_sums,
     peek_reading_count,
 )
+from wsn_common.regions import DirtyRegion
+from wsn_common.tile_updates import TileUpdate, decode_tile_update, encode_tile_update
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -118,7 +118,10 @@ def test_the_readings_batch_decoder_raises_only_message_errors(payload):
 
 
 GOOD_BATCH = encode_readings([0, 1, 2], [1, 2, 3], [1.0, 1.0, 1.0], [0.1, float("nan"), 0.2])
-GOOD_SUMS = encode_tile_sums(3, 1024.0, [0, 2, 0, 2], np.arange(8, dtype=np.int64).reshape(2, 2, 2))
+GOOD_UPDATE = encode_tile_update(TileUpdate(
+    epoch=5, seq=3, base_seq=2, scale=1024.0, region=DirtyRegion(0, 2, 0, 2), full=False,
+    index=(np.array([0, 3], np.uint32), np.array([1], np.uint32)),
+    values=(np.array([7, -9], np.int64), np.array([2**40], np.int64))))
 
 
 @FUZZ
@@ -130,9 +133,9 @@ def test_mutated_batches_decode_or_raise_message_errors(payload):
 
 
 @FUZZ
-@given(payload=st.one_of(st.binary(max_size=200), mutated(GOOD_SUMS)))
-def test_the_tile_sums_decoder_raises_only_message_errors(payload):
-    only_message_errors(decode_tile_sums, payload)
+@given(payload=st.one_of(st.binary(max_size=200), mutated(GOOD_UPDATE)))
+def test_the_tile_update_decoder_raises_only_message_errors(payload):
+    only_message_errors(decode_tile_update, payload)
 
 
 @FUZZ

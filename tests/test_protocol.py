@@ -35,9 +35,7 @@ from wsn_common.protocol import (
     SensorAnnouncement,
     WorldCommand,
     decode_readings,
-    decode_tile_sums,
     encode_readings,
-    encode_tile_sums,
     json_schemas,
     peek_reading_count,
 )
@@ -461,19 +459,6 @@ def test_example_follows_a_plan_from_a_fake_ccd(endpoint, net):
     # 20 Hz poses: 0.7 m at 1 m/s is about 14 poses while moving
     moving = [p for p in poses if (p.x, p.y) != start and (p.x, p.y) != goal]
     assert 10 <= len(moving) <= 16
-
-
-def test_tile_sums_round_trip_and_refusals():
-    sums = np.arange(2 * 3 * 2, dtype=np.int64).reshape(2, 3, 2) * (2**40)
-    payload = encode_tile_sums(7, 2.0**50, [10, 12, 20, 23], sums)
-    version, scale, region, back = decode_tile_sums(payload)
-    assert (version, scale, region) == (7, 2.0**50, [10, 12, 20, 23])
-    np.testing.assert_array_equal(back, sums)
-    with pytest.raises(ConfigError):
-        encode_tile_sums(1, 1.0, [0, 1, 0, 1], sums)
-    for bad in (b"", payload[:10], b"XXXX" + payload[4:], payload[:-8], payload + b"\0" * 8):
-        with pytest.raises(MessageError):
-            decode_tile_sums(bad)
 
 
 def test_tile_keys():

@@ -17,7 +17,8 @@ from ccd_server.service.coordinator import TiledMapService
 from ccd_server.service.tile_worker import TileWorkerService
 from wsn_common.geometry import Grid
 from wsn_common.io.memory_bus import MemoryBus, MemoryNetwork
-from wsn_common.protocol import CcdStatus, Keys, Tiling, decode_readings, decode_tile_sums
+from wsn_common.tile_updates import decode_tile_update
+from wsn_common.protocol import CcdStatus, Keys, Tiling, decode_readings
 from wsn_common.tiling import TileLayout, TileRouting
 
 from conftest import wait_for
@@ -147,11 +148,11 @@ async def test_a_dead_workers_tile_goes_indeterminate_and_its_restart_refills_it
 
 
 async def captured_sums(h: TiledCcd, tile_id: str) -> list[bytes]:
-    """Sums the worker of ``tile_id`` publishes from now on (non-empty regions only)."""
+    """Sums the worker of ``tile_id`` publishes from now on (updates that change something)."""
     out: list[bytes] = []
 
     def keep(key, payload):
-        if decode_tile_sums(payload)[2][1] > decode_tile_sums(payload)[2][0]:
+        if decode_tile_update(payload).n_changed:
             out.append(payload)
     h.node.bus.subscribe(KEYS.tile_sums(tile_id), keep)
     return out

@@ -11,6 +11,8 @@ from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, build_sensor_array
 from wsn_common.regions import DirtyRegion
 from ccd_server.mapping.stitched_map import StitchedMap
+from ccd_server.mapping.tile_update import changed_points, nonzero_points
+from wsn_common.tile_updates import TileUpdate
 from wsn_common.tiling import TileLayout, TileRouting, parse_tiles
 
 MODEL = SensorModelConfig()
@@ -105,10 +107,15 @@ def test_stitched_tiles_equal_one_map_bit_for_bit(union, lam, spec):
     rng = np.random.default_rng(3)
     stitched = StitchedMap(GRID.shape, agg)
 
-    def send(k, dirty):  # only what changed crosses to the coordinator, in global coordinates
+    sent = [np.zeros(m.sums().shape, dtype=np.int64) for m in tiles]  # what each worker last sent
+    seq = [0] * len(tiles)
+
+    def send(k, dirty):  # only the changed points cross to the coordinator, as the workers send them
         if not dirty.is_empty:
-            o = lay.tiles[k].region
-            stitched.write(dirty.shifted(o.row0, o.col0), tiles[k].sums(dirty), tiles[k].scale)
+            index, values = changed_points(tiles[k].sums(), sent[k], dirty)
+            seq[k] += 1
+            stitched.apply(TileUpdate(1, seq[k], seq[k] - 1, tiles[k].scale, lay.tiles[k].region, False,
+                                      index, values))
 
     for step in range(6):
         idx, r, t = _stream(rng, 700, t0=step * 0.4)
@@ -134,11 +141,18 @@ def test_stitched_tiles_equal_one_map_bit_for_bit(union, lam, spec):
 def test_stitched_map_refuses_mismatched_tiles_and_clears():
     agg = AggregationConfig()
     m = StitchedMap((4, 6), agg)
-    m.write(DirtyRegion(0, 2, 0, 3), np.ones((2, 3, 2), dtype=np.int64), 2.0)
+
+    def full(region, scale):
+        index, values = nonzero_points(np.ones((region.row1 - region.row0, region.col1 - region.col0, 2),
+                                               dtype=np.int64))
+        return TileUpdate(1, 1, 0, scale, region, True, index, values)
+
+    m.apply(full(DirtyRegion(0, 2, 0, 3), 2.0))
+    assert (m.sums(DirtyRegion(0, 2, 0, 3)) == 1).all() and not m.sums(DirtyRegion(2, 4, 0, 6)).any()
     with pytest.raises(MessageError):
-        m.write(DirtyRegion(0, 2, 0, 3), np.ones((2, 3, 2), dtype=np.int64), 4.0)
+        m.apply(full(DirtyRegion(0, 2, 0, 3), 4.0))
     with pytest.raises(MessageError):
-        m.write(DirtyRegion(3, 5, 0, 3), np.ones((2, 3, 2), dtype=np.int64), 2.0)
+        m.apply(full(DirtyRegion(3, 5, 0, 3), 2.0))
     m.clear(DirtyRegion(0, 4, 0, 6))
     assert not m.sums().any()
     assert (m.sets().I == 1.0).all()

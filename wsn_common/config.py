@@ -125,6 +125,11 @@ class AggregationConfig(_Model):
     window_readings: int = Field(20, ge=1, le=1024)
     window_s: float = Field(1.5, gt=0)
     drop_on_jump_m: float | None = Field(0.1, gt=0)
+    drop_on_closer_m: float | None = Field(
+        0.02, gt=0, description="with drop_on_jump_m set: an echo nearer than every range in the sensor's "
+                                "window (no echo = the maximum range) by more than this drops the window at "
+                                "once, a farther jump only when the next reading confirms it (docs/MODEL.md, "
+                                "'Drop on jump'); ~2 x the range noise. None: every jump drops at once")
 
 
 class BaselineConfig(_Model):
@@ -219,6 +224,24 @@ class WorldConfig(_Model):
 # --------------------------------------------------------------------------------------------
 
 
+class PlanningMapConfig(_Model):
+    """Which map the CCD's navigator plans on (``ccd_server.planning.baseline_costs``).
+
+    ``fuzzy`` (the system): the fuzzy map's S and U. ``binary``: the paper's binary occupancy
+    grid (Fig. 8; a cell is blocked when any point has occupancy probability above
+    ``baselines.occupied_probability``; unknown counts as free). ``logodds``: the Elfes
+    log-odds grid per raster point: a point is blocked when its occupancy probability exceeds
+    ``logodds_occupied_probability``, and where nothing was seen (probability exactly 0.5)
+    unless ``logodds_unknown_free``; its weights use the probability as U. Both baselines need
+    the log-odds grid (not with ``--no-baselines``, nor a tiled CCD).
+    """
+
+    kind: Literal["fuzzy", "binary", "logodds"] = "fuzzy"
+    logodds_occupied_probability: float = Field(
+        0.5, gt=0, lt=1, description="logodds: probability above this blocks a point")
+    logodds_unknown_free: bool = Field(True, description="logodds: never-seen points are free (optimistic)")
+
+
 class PlannerConfig(_Model):
     """Costs on the fine raster (docs/MODEL.md, "Planning on the fuzzy map")."""
 
@@ -238,6 +261,7 @@ class PlannerConfig(_Model):
         0.1, ge=0, lt=1, description="S margin below the safe threshold that makes a current plan blocked")
     waypoint_cost_tolerance: float = Field(
         0.05, ge=0, description="a waypoint shortcut may cost this fraction more than the raster path")
+    map: PlanningMapConfig = Field(default_factory=PlanningMapConfig)
 
 
 class RobotConfig(_Model):
@@ -331,6 +355,24 @@ class NodesConfig(_Model):
         60.0, gt=0, description="the window of the node processes' restart budget")
 
 
+class WirelessConfig(_Model):
+    """The network's wireless side (docs/WIRELESS.md): sonar crosstalk between sensors whose
+    cones overlap and that ping in the same slot, a firing schedule that avoids it, and a lossy,
+    late radio link from each node to the CCD. All off by default."""
+
+    crosstalk: bool = Field(False, description="co-firing overlapping sensors may hear each other")
+    crosstalk_prob: float = Field(
+        0.25, ge=0, le=1, description="chance a sensor hears one co-firing overlapping neighbour in a round")
+    crosstalk_direct: bool = Field(True, description="facing sensors also hear each other's pulse directly")
+    schedule: Literal["none", "colouring"] = Field(
+        "none", description="none: every sensor pings every tick; colouring: one slot of a colouring "
+                            "of the overlap graph per tick (per-sensor rate nodes.rate_hz / slots)")
+    link_loss: float = Field(0.0, ge=0, le=1, description="chance a published batch never arrives")
+    link_delay_s: float = Field(0.0, ge=0, le=10, description="fixed delay of every delivered batch")
+    link_jitter_s: float = Field(0.0, ge=0, le=10, description="plus U(0, this) seconds per batch")
+    seed: int = Field(0, description="seed of the crosstalk and link draws (with the node index)")
+
+
 class CcdConfig(_Model):
     """The CCD service."""
 
@@ -339,6 +381,13 @@ class CcdConfig(_Model):
     max_pending_readings: int = Field(2_000_000, ge=1, description="beyond this, drop and count")
     placement_tolerance_m: float = Field(1e-3, ge=0)
     robot_echo_margin_m: float = Field(0.03, ge=0, description="echo this close to a robot is its own")
+    placement_retry_s: tuple[float, float] = Field(
+        (0.5, 5.0), description="a CCD (or tile worker) asks a live node whose placements it has not "
+                                "taken again after the first of these, doubling up to the second (s)")
+    robot_disc_lag_s: float = Field(
+        10.0, ge=0, description="a robot's echoes may reach the map this long before its disc does (a busy "
+                                "coordinator relays discs late): a sonar window they dropped that long before "
+                                "is restored when the disc explains them")
     tiles: str | None = Field(
         None, pattern=r"^[1-9][0-9]*x[1-9][0-9]*$",
         description="COLSxROWS: shard the map over this many worker processes (run --tiles); "
@@ -387,6 +436,11 @@ class CcdConfig(_Model):
     max_backlog_age_s: float = Field(
         0.1, gt=0, description="readings queued longer than this are shed (counted as dropped): under a "
                                "flood fresh readings, liveliness, status and plans come first")
+    backlog_latest_first: bool = Field(
+        True, description="a step that cannot apply every queued reading first sheds (counts as "
+                          "dropped) the batches a newer queued batch of the same node and sensors "
+                          "supersedes: under a flood the map gets the newest readings, not ones "
+                          "max_backlog_age_s old")
     map_notify_interval_s: float = Field(
         0.05, ge=0, description="map changes reach the navigation at most this often (accumulated in "
                                 "between): a flood of small steps costs it no more than the nodes' "
@@ -449,6 +503,7 @@ class ScenarioConfig(_Model):
     fleet: FleetConfig = Field(default_factory=FleetConfig)
     network: NetworkConfig = Field(default_factory=NetworkConfig)
     nodes: NodesConfig = Field(default_factory=NodesConfig)
+    wireless: WirelessConfig = Field(default_factory=WirelessConfig)
     ccd: CcdConfig = Field(default_factory=CcdConfig)
     viewer: ViewerConfig = Field(default_factory=ViewerConfig)
 
@@ -568,7 +623,7 @@ def config_from_json(text: str) -> ScenarioConfig:
 __all__ = [
     "AreaConfig", "SensorPlacement", "SensorLayoutConfig", "SensorModelConfig",
     "AggregationConfig", "BaselineConfig", "RectShape", "CircleShape", "PolygonShape", "Shape", "ObstacleConfig",
-    "WorldConfig", "PlannerConfig", "RobotConfig", "NetworkConfig", "NodesConfig", "CcdConfig",
+    "WorldConfig", "PlanningMapConfig", "PlannerConfig", "RobotConfig", "NetworkConfig", "NodesConfig", "WirelessConfig", "CcdConfig",
     "ScenarioConfig", "load_config", "config_from_dict", "apply_overrides", "dump_config",
     "config_from_json",
 ]

@@ -234,45 +234,6 @@ def peek_reading_count(payload: bytes | bytearray | memoryview) -> int | None:
 
 
 # --------------------------------------------------------------------------------------------
-# Tile sums: a tiled CCD worker's fixed-point map evidence, binary
-# --------------------------------------------------------------------------------------------
-
-TILE_SUMS_MAGIC = b"WSNT"
-_TILE_HEADER = struct.Struct("<4sBBHQdIIII")  # magic, version, flags, reserved, map version,
-TILE_SUMS_HEADER_SIZE = _TILE_HEADER.size      # scale, row0, row1, col0, col1 (global raster)
-
-
-def encode_tile_sums(map_version: int, scale: float, region, sums: np.ndarray) -> bytes:
-    """A rectangle of a tile's fixed-point sums: ``sums`` is int64 of shape (rows, cols, 2)
-    (transformed empty and occupied evidence times ``scale``), ``region`` its place in the
-    global raster ``[row0, row1, col0, col1]``."""
-    r0, r1, c0, c1 = (int(v) for v in region)
-    arr = np.ascontiguousarray(sums, dtype="<i8")
-    if arr.shape != (r1 - r0, c1 - c0, 2):
-        raise ConfigError(f"sums of shape {arr.shape} do not fit region {[r0, r1, c0, c1]}")
-    return _TILE_HEADER.pack(TILE_SUMS_MAGIC, PROTOCOL_VERSION, 0, 0, int(map_version), float(scale),
-                             r0, r1, c0, c1) + arr.tobytes()
-
-
-def decode_tile_sums(payload: bytes | bytearray | memoryview) -> tuple[int, float, list[int], np.ndarray]:
-    """``(map_version, scale, region, sums (rows, cols, 2) int64)``; ``MessageError`` if malformed."""
-    buf = memoryview(payload)
-    if len(buf) < TILE_SUMS_HEADER_SIZE:
-        raise MessageError(f"tile sums payload of {len(buf)} bytes is shorter than its header")
-    magic, version, _f, _r, map_version, scale, r0, r1, c0, c1 = _TILE_HEADER.unpack_from(buf, 0)
-    if magic != TILE_SUMS_MAGIC or version != PROTOCOL_VERSION:
-        raise MessageError("tile sums payload has a wrong magic or version")
-    if r1 < r0 or c1 < c0 or not (scale > 0 and np.isfinite(scale)):
-        raise MessageError("tile sums header is inconsistent")
-    count = (r1 - r0) * (c1 - c0) * 2
-    if len(buf) != TILE_SUMS_HEADER_SIZE + 8 * count:
-        raise MessageError(f"tile sums payload is {len(buf)} bytes, header says "
-                           f"{TILE_SUMS_HEADER_SIZE + 8 * count}")
-    sums = np.frombuffer(buf, dtype="<i8", count=count, offset=TILE_SUMS_HEADER_SIZE)
-    return int(map_version), float(scale), [r0, r1, c0, c1], sums.reshape(r1 - r0, c1 - c0, 2).copy()
-
-
-# --------------------------------------------------------------------------------------------
 # JSON messages
 # --------------------------------------------------------------------------------------------
 

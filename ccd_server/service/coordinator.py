@@ -5,8 +5,9 @@ and this coordinator in the main process. Zenoh does all the routing:
 
 - the coordinator announces the layout on ``ccd/tiling``; nodes then publish each sensor's
   readings on the key of every tile its cone reaches (``tiling.TileRouting``);
-- each worker applies its tile's readings and sends the sums of what changed on
-  ``ccd/tiles/{tile}/sums``, with its counters on ``ccd/tiles/{tile}/status``;
+- each worker applies its tile's readings and sends the sums of the points that changed on
+  ``ccd/tiles/{tile}/sums`` (``tile_update``: a full update, then a chain of exact deltas),
+  with its counters on ``ccd/tiles/{tile}/status``;
 - the coordinator writes the sums into a ``StitchedMap`` (equal to a single process's map, bit
   for bit), and serves ``ccd/map``, ``ccd/status`` and ``ccd/map/updates`` from it; the
   navigation service plans on it exactly as on the single-process map;
@@ -15,9 +16,10 @@ and this coordinator in the main process. Zenoh does all the routing:
 A worker whose liveliness token goes away has its tile cleared to indeterminate (never left
 safe on old evidence) until it, or its restart, sends the tile again. Sums count only from a
 worker whose token is there: a dead worker's sample or snapshot reply that arrives after its
-token went (Zenoh does not order liveliness against data) must not refill the wiped tile; a
-starting worker's sums that overtake its token are not lost either, as the coordinator asks
-for the whole tile when the token appears. Readings a node still
+token went (Zenoh does not order liveliness against data) must not refill the wiped tile, nor
+may anything of that worker's epoch after it (``tile_update.UpdateChain``); a starting worker's
+sums that overtake its token are not lost either, as the coordinator asks for the whole tile
+when the token appears, and again whenever a delta does not continue its tile's chain. Readings a node still
 publishes on the untiled key are counted (``not_routed_to_a_tile``), never silently lost.
 
 Threads: transport callbacks only push ``feed_messages`` into an ``AsyncInbox``; state changes
@@ -36,16 +38,19 @@ import numpy as np
 from ccd_server.mapping.map_core import map_arrays, npz_bytes
 from ccd_server.mapping.registry import SensorRegistry
 from ccd_server.mapping.stitched_map import StitchedMap
+from ccd_server.mapping.tile_update import UpdateChain
+from wsn_common.tile_updates import decode_tile_update
 from ccd_server.service.feed_messages import (
     NodeLiveliness,
     PlacementsArrived,
     TileStatusArrived,
     TileSumsArrived,
+    TileSumsAsked,
     TruthFetched,
     WorkerLiveliness,
     WorldChanged,
 )
-from ccd_server.service.map_feed import MapFeed
+from ccd_server.service.map_feed import MapFeed, map_update_at
 from ccd_server.service.tiling_announcer import announce_tiling, tiling_message
 from ccd_server.service.world_truth import fetch_truth
 from wsn_common.config import ScenarioConfig
@@ -59,7 +64,6 @@ from wsn_common.protocol import (
     RobotDiscs,
     SensorAnnouncement,
     TileSummary,
-    decode_tile_sums,
     peek_reading_count,
 )
 from wsn_common.regions import DirtyRegion
@@ -88,7 +92,8 @@ class TiledMapService(MapFeed):
         self.worker_status: dict[str, CcdStatus] = {}
         self.workers_alive: set[str] = set()
         self.started = time.time()
-        self._tile_version = {t.id: -1 for t in layout.tiles}
+        self._chains = {t.id: UpdateChain() for t in layout.tiles}
+        self._asking: set[str] = set()  # tiles whose full update has been asked for
         self._unrouted = 0
         self._unrouted_lock = threading.Lock()
         self._inbox: AsyncInbox | None = None
@@ -170,6 +175,12 @@ class TiledMapService(MapFeed):
     def _handle(self, msg: object) -> None:
         if isinstance(msg, TileSumsArrived):
             self._on_sums(msg.tile_id, msg.payload)
+        elif isinstance(msg, TileSumsAsked):
+            self._asking.discard(msg.tile_id)
+            chain = self._chains[msg.tile_id]
+            if chain.wants_full and msg.tile_id in self.workers_alive:  # the reply did not close the gap
+                self._asking.add(msg.tile_id)
+                self._spawn(self._ask_sums, msg.tile_id)
         elif isinstance(msg, TileStatusArrived):
             self.worker_status[msg.tile_id] = CcdStatus.from_bytes(msg.payload)
         elif isinstance(msg, PlacementsArrived):
@@ -198,16 +209,16 @@ class TiledMapService(MapFeed):
             # starting worker's early sums are asked for again when its token appears)
             log.debug("ignored sums of tile %s, whose worker is not up", tile_id)
             return
-        version, scale, region_list, sums = decode_tile_sums(payload)
-        region = DirtyRegion(*region_list)
-        if region.is_empty:
-            return
-        if region.intersection(tile.region) != region:
-            raise MessageError(f"tile {tile_id} sent sums for {region_list}, outside its {tile.region.as_list()}")
-        if version < self._tile_version[tile_id]:
-            return  # older than what we hold (a snapshot overtaken by an update)
-        self._tile_version[tile_id] = version
-        self._changed(self.map.write(region, sums, scale))
+        update = decode_tile_update(payload)
+        if update.region != tile.region:
+            raise MessageError(f"tile {tile_id} sent sums for {update.region.as_list()}, "
+                               f"not its {tile.region.as_list()}")
+        chain = self._chains[tile_id]
+        for u in chain.offer(update):
+            self._changed(self.map.apply(u))
+        if chain.wants_full and tile_id not in self._asking:
+            self._asking.add(tile_id)
+            self._spawn(self._ask_sums, tile_id)
 
     def _on_worker(self, tile_id: str, alive: bool) -> None:
         try:
@@ -215,16 +226,27 @@ class TiledMapService(MapFeed):
         except ConfigError:
             log.warning("a worker for tile %s, which is not in the %s layout, is up", tile_id, self.layout.spec)
             return
-        self._tile_version[tile_id] = -1  # a (re)started worker counts its versions afresh
         if alive:
             self.workers_alive.add(tile_id)
             log.info("tile worker %s is up", tile_id)
+            self._asking.add(tile_id)
             self._spawn(self._ask_sums, tile_id)
         else:
             self.workers_alive.discard(tile_id)
+            self._chains[tile_id].reset()  # nothing of this worker counts any more
             log.warning("tile worker %s is gone: its tile %s is indeterminate until it is back",
                         tile_id, tile.region.as_list())
             self._changed(self.map.clear(tile.region), urgent=True)
+
+    def _map_update_message(self, region: DirtyRegion, sent: np.ndarray, base: int):
+        """Only the points the workers' updates changed get their S derived (``map_update_at``);
+        after a full update or a cleared tile, the whole region."""
+        flat = self.map.take_changed_points()
+        if flat is None:
+            return super()._map_update_message(region, sent, base)
+        ccd = self.cfg.ccd
+        return map_update_at(self.version, base, flat, self.grid, self.map.safe_at(flat), sent,
+                             block_points=ccd.update_block_points, compress=ccd.update_compress)
 
     # ---- background queries -------------------------------------------------------------------
     def _ask_placements(self, selector: str) -> None:
@@ -234,8 +256,11 @@ class TiledMapService(MapFeed):
     def _ask_sums(self, tile_id: str) -> None:
         """Executor: a worker's whole tile (it waits up to ``ccd.query_reply_timeout_s`` for its
         loop, so this query does too)."""
-        for _key, payload in self.bus.get(self.keys.tile_sums(tile_id), self.cfg.ccd.query_reply_timeout_s):
-            self._inbox.push(TileSumsArrived(tile_id, payload))
+        try:
+            for _key, payload in self.bus.get(self.keys.tile_sums(tile_id), self.cfg.ccd.query_reply_timeout_s):
+                self._inbox.push(TileSumsArrived(tile_id, payload))
+        finally:
+            self._inbox.push(TileSumsAsked(tile_id))
 
     def _refresh_truth(self) -> None:
         truth = fetch_truth(self.bus, self.keys, self.grid, self.cfg.network.query_timeout_s)

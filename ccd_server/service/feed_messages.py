@@ -56,6 +56,13 @@ class TileSumsArrived:
 
 
 @dataclass(frozen=True)
+class TileSumsAsked:
+    """The coordinator: a query for a worker's full update is over (replies, if any, came first)."""
+
+    tile_id: str
+
+
+@dataclass(frozen=True)
 class TileStatusArrived:
     """The coordinator: a worker's ``ccd/tiles/{tile}/status``."""
 
@@ -72,4 +79,4 @@ class WorkerLiveliness:
 
 
 __all__ = ["NodeLiveliness", "PlacementsArrived", "RobotDiscsArrived", "TileStatusArrived",
-           "TileSumsArrived", "TruthFetched", "WorkerLiveliness", "WorldChanged"]
+           "TileSumsArrived", "TileSumsAsked", "TruthFetched", "WorkerLiveliness", "WorldChanged"]

@@ -125,8 +125,9 @@ class MapFeed:
         """On the loop: the map changed in ``dirty``; remember it for the next update and tell
         the listeners, at most every ``ccd.map_notify_interval_s`` (the changes in between are
         joined): under a flood the map changes after every short step, and each change costs
-        the navigation a costmap update and a replan. ``urgent`` (evidence lost: a dead node or
-        tile worker) tells them at once: what no live sensor sees must never stay safe."""
+        the navigation a costmap update and a replan. ``urgent`` tells them at once: evidence lost (a dead
+        node or tile worker: what no live sensor sees must never stay safe), or a step with
+        nothing queued behind it (nothing to join it with; waiting would only delay a reroute)."""
         if dirty.is_empty:
             return
         self._pending_update = self._pending_update.union(dirty)
@@ -158,10 +159,16 @@ class MapFeed:
             await asyncio.sleep(ccd.update_publish_interval_s)
             region, self._pending_update = self._pending_update, DirtyRegion.none()
             if not region.is_empty:
-                msg = map_update(self.version, base, region, self.grid, self.sets(region).S, sent,
-                                 block_points=ccd.update_block_points, compress=ccd.update_compress)
+                msg = self._map_update_message(region, sent, base)
                 self._update_pub.put(msg.to_bytes())
                 base = msg.map_version
+
+    def _map_update_message(self, region: DirtyRegion, sent: np.ndarray, base: int) -> MapUpdate:
+        """The ``ccd/map/updates`` message for a change within ``region`` (``map_update``); the
+        tiled coordinator, which knows the changed points, overrides it."""
+        ccd = self.cfg.ccd
+        return map_update(self.version, base, region, self.grid, self.sets(region).S, sent,
+                          block_points=ccd.update_block_points, compress=ccd.update_compress)
 
     def _status_bytes(self) -> bytes:
         status = self.status()  # type: ignore[attr-defined]  # each subclass's status()
@@ -272,4 +279,37 @@ def map_update(version: int, base_version: int, region: DirtyRegion, grid: Grid,
                                 compress=compress)
 
 
-__all__ = ["MapFeed", "NavigableMap", "TaskGuard", "map_update", "quantise_safe"]
+def map_update_at(version: int, base_version: int, flat: np.ndarray, grid: Grid, S: np.ndarray,
+                  sent: np.ndarray, *, block_points: int = 32, compress: bool = True) -> MapUpdate:
+    """``map_update`` for a change known point by point: ``flat`` (increasing row-major raster
+    indices) are the only points whose sums changed, ``S`` their safe degrees. The same message
+    as ``map_update`` over any region holding them (every other point's level is unchanged),
+    without deriving the sets of the points that did not change: at 20 Hz on the 160,000-sensor
+    floor every update's bounding box is the whole 2000 x 2000 raster, of which ~14 % changed."""
+    rows, cols = grid.shape
+    b = int(block_points)
+    flat = np.asarray(flat, dtype=np.int64)
+    levels = sent.reshape(-1)  # a view: sent is the C-contiguous full raster
+    new = quantise_safe(np.asarray(S))
+    moved = flat[new != levels[flat]]
+    levels[flat] = new
+    r, c = np.divmod(moved, cols)
+    blocks = np.unique((r // b) * (-(-cols // b)) + c // b)  # sorted: row of blocks, then column
+    patches = []
+    i = 0
+    nbc = -(-cols // b)
+    while i < blocks.size:
+        k = i
+        while k + 1 < blocks.size and blocks[k + 1] == blocks[k] + 1 and (blocks[k + 1] % nbc) != 0:
+            k += 1
+        br, bc0 = divmod(int(blocks[i]), nbc)
+        bc1 = int(blocks[k]) % nbc + 1
+        r0, r1, c0, c1 = br * b, min((br + 1) * b, rows), bc0 * b, min(bc1 * b, cols)
+        patches.append(([r0, r1, c0, c1], sent[r0:r1, c0:c1].copy()))
+        i = k + 1
+    return MapUpdate.of_patches(map_version=version, base_version=base_version, shape=grid.shape,
+                                resolution_m=grid.resolution_m, patches=patches, stamp=time.time(),
+                                compress=compress)
+
+
+__all__ = ["MapFeed", "NavigableMap", "TaskGuard", "map_update", "map_update_at", "quantise_safe"]

@@ -1,10 +1,11 @@
 """One worker of a tiled CCD: its tile's readings into a tile ``MapCore``, sums out (asyncio shell).
 
 ``ccd-server tile-worker`` runs one per tile (``coordinator`` explains the tiled CCD). The
-worker takes readings from ``tiles/{tile}/readings/*``, sends the fixed-point sums of what
-changed on ``ccd/tiles/{tile}/sums`` (global coordinates) and its counters on
-``ccd/tiles/{tile}/status`` every ``ccd.tile_publish_interval_s``, answers both keys as
-queryables (the coordinator's snapshot on a worker's start), learns the robots from the
+worker takes readings from ``tiles/{tile}/readings/*``, sends the fixed-point sums of the points
+that changed since its previous update on ``ccd/tiles/{tile}/sums`` (``tile_update``: exact
+values, a chain of deltas after one full update) and its counters on ``ccd/tiles/{tile}/status``
+every ``ccd.tile_publish_interval_s``, answers both keys as queryables (the sums key with a full
+update of what it last sent: the coordinator's snapshot on a worker's start or after a gap), learns the robots from the
 coordinator's ``ccd/robot_discs``, and declares its liveliness token last, so whoever sees it
 can already ask.
 """
@@ -23,7 +24,9 @@ from ccd_server.service.feed_messages import RobotDiscsArrived
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError
 from wsn_common.io.transport import Transport
-from wsn_common.protocol import RobotDiscs, encode_tile_sums
+from ccd_server.mapping.tile_update import changed_points, nonzero_points
+from wsn_common.tile_updates import TileUpdate, encode_tile_update
+from wsn_common.protocol import RobotDiscs
 from wsn_common.regions import DirtyRegion
 from wsn_common.tiling import Tile
 
@@ -37,6 +40,10 @@ class TileWorkerService(MapCoreFeed):
         super().__init__(cfg, bus, MapCore(cfg, with_baselines=False, tile=tile, clock=time.time))
         self.tile = tile
         self._status_pub = None
+        # the update chain: the sums the coordinator was last sent, and the updates so far
+        self._sent = np.zeros(self.core.map.sums().shape, dtype=np.int64)
+        self._seq = 0
+        self._epoch = time.time_ns()  # a restart's updates are told from its predecessor's
 
     async def start(self) -> None:
         await super().start()
@@ -69,23 +76,35 @@ class TileWorkerService(MapCoreFeed):
             super()._handle(msg)
 
     async def _publish_sums_loop(self) -> None:
-        """The sums of what changed (global coordinates) and the worker's status, every
-        ``ccd.tile_publish_interval_s``; the first round sends the whole tile."""
+        """The sums that changed (``tile_update``) and the worker's status, every
+        ``ccd.tile_publish_interval_s``; the first round is a full update of the whole tile."""
         period = self.cfg.ccd.tile_publish_interval_s
         self._pending_update = DirtyRegion.full(self.core.map.shape)
         while True:
             region, self._pending_update = self._pending_update, DirtyRegion.none()
-            if not region.is_empty:
-                self._update_pub.put(self._sums_bytes(region))
+            if self._seq == 0 or not region.is_empty:
+                payload = self._update_bytes(region)
+                if payload is not None:
+                    self._update_pub.put(payload)
             self._status_pub.put(self._status_bytes())
             await asyncio.sleep(period)
 
-    def _sums_bytes(self, local: DirtyRegion) -> bytes:
-        m, o = self.core.map, self.tile.region
-        return encode_tile_sums(m.version, m.scale, local.shifted(o.row0, o.col0).as_list(), m.sums(local))
+    def _update_bytes(self, local: DirtyRegion) -> bytes | None:
+        """The next update of the chain: the points in ``local`` (tile-local) whose sums differ
+        from what was sent (None if none do); the first one is full."""
+        index, values = changed_points(self.core.map.sums(), self._sent, local)
+        full = self._seq == 0
+        if not full and index[0].size == 0 and index[1].size == 0:
+            return None
+        self._seq += 1
+        return encode_tile_update(TileUpdate(self._epoch, self._seq, self._seq - 1, self.core.map.scale,
+                                             self.tile.region, full, index, values))
 
     def _all_sums(self) -> bytes:
-        return self._sums_bytes(DirtyRegion.full(self.core.map.shape))
+        """A full update of what the coordinator was last sent (the chain's current state)."""
+        index, values = nonzero_points(self._sent)
+        return encode_tile_update(TileUpdate(self._epoch, self._seq, self._seq, self.core.map.scale,
+                                             self.tile.region, True, index, values))
 
 
 __all__ = ["TileWorkerService"]

@@ -7,7 +7,7 @@ and Foxglove. Two families of channels:
 - one channel per protocol key seen (topic = the Zenoh key, e.g. ``wsn/robots/r1/pose``),
   with metadata ``key_class`` (``keyclass.KINDS``) and, for JSON messages, the JSON Schema of
   the pydantic model (schema name ``wsn.<Model>``, encoding ``jsonschema``). Binary payloads
-  (readings batches, ``ccd/map`` NPZ replies, tile sums) are ``application/octet-stream``
+  (readings batches, ``ccd/map`` NPZ replies, tile updates) are ``application/octet-stream``
   with the format named in the metadata; node liveliness tokens are ``wsn.Liveliness`` JSON
   (``{"alive": true}``).
 
@@ -30,7 +30,7 @@ BINARY_ENCODING = "application/octet-stream"
 BINARY_FORMATS = {"readings": "WSNR readings batch, docs/PROTOCOL.md §4",
                   "tile_readings": "WSNR readings batch, docs/PROTOCOL.md §4",
                   "map": "NPZ map file, docs/PROTOCOL.md §6",
-                  "tile_sums": "WSNT tile sums, docs/PROTOCOL.md §9"}
+                  "tile_sums": "WSND tile updates, docs/PROTOCOL.md §9"}
 LIVELINESS_SCHEMA = {"type": "object", "title": "Liveliness", "additionalProperties": False,
                      "properties": {"alive": {"type": "boolean"}}, "required": ["alive"]}
 METADATA_NAME = "ccd-view"
