@@ -12,6 +12,12 @@ the one they declared (join, goal), else the config's; they leave it on their ``
 their liveliness token goes, or after ``ccd.robot_timeout_s`` without a pose
 (``sensor_nodes.robots.RobotBodies`` decides, the loop applies at its next tick).
 
+The wireless side (``cfg.wireless``, docs/WIRELESS.md, all off by default): with a firing
+schedule a tick reads only the sensors of the current slot; with crosstalk a read sensor may hear
+a co-firing overlapping neighbour's pulse first (``sensor_nodes.crosstalk``); with a lossy or
+late link each batch is dropped or handed to a sender thread that publishes it when due
+(``sensor_nodes.radio_link``), so the loop never waits for the radio.
+
 Order at start-up matters for late joiners: queryables first (the node's sensor announcement
 and world state), then the liveliness token, so a CCD that sees the token can always query.
 """
@@ -22,6 +28,7 @@ import logging
 import queue
 import threading
 import time
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -58,6 +65,9 @@ from sensor_nodes.routing import (
     node_id_for,
     node_share,
 )
+from sensor_nodes.crosstalk import ConeOverlaps, Crosstalk
+from sensor_nodes.firing_schedule import FiringSchedule
+from sensor_nodes.radio_link import DelayLine, RadioLink
 from sensor_nodes.robots import BodyChange, Placed, Removed, RobotBodies
 from sensor_nodes.sonar import SonarSimulator
 
@@ -156,6 +166,56 @@ class NodeCounters:
     robot_radii_refused: int = 0  # declared radii above ccd.max_robot_radius_m (ignored)
     robots_arrived: int = 0
     robots_departed: int = 0
+    batches_lost_link: int = 0  # simulated radio losses (cfg.wireless.link_loss): never published
+    readings_lost_link: int = 0
+    readings_crosstalk: int = 0  # readings whose first echo was a neighbour's pulse (simulated)
+
+
+class DelayedSender:
+    """Publishes batches when the simulated link delivers them, on its own thread, so a late
+    link never blocks the node's loop (``radio_link.DelayLine`` holds them meanwhile)."""
+
+    def __init__(self, name: str) -> None:
+        self._line: DelayLine[tuple[Publisher, bytes]] = DelayLine()
+        self._cv = threading.Condition()
+        self._stopping = False
+        self._thread = threading.Thread(target=self._run, name=f"{name}-radio", daemon=True)
+        self._thread.start()
+
+    def schedule(self, due_s: float, pub: Publisher, payload: bytes) -> None:
+        """Publish ``payload`` on ``pub`` at wall-clock time ``due_s``."""
+        with self._cv:
+            self._line.push(due_s, (pub, payload))
+            self._cv.notify()
+
+    def pending(self) -> int:
+        with self._cv:
+            return len(self._line)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while True:
+                    due = self._line.next_due()
+                    if due is None and self._stopping:
+                        return
+                    wait = None if due is None else due - time.time()
+                    if wait is not None and wait <= 0:
+                        ready = self._line.pop_due(time.time())
+                        break
+                    self._cv.wait(wait)
+            for pub, payload in ready:
+                try:
+                    pub.put(payload)
+                except Exception:  # a closed session at shutdown: the batch is simply lost
+                    log.debug("delayed batch not published", exc_info=True)
+
+    def close(self, timeout_s: float) -> None:
+        """Publish what is in flight (each at its due time), then stop; at most ``timeout_s``."""
+        with self._cv:
+            self._stopping = True
+            self._cv.notify()
+        self._thread.join(timeout_s)
 
 
 class SensorNode:
@@ -194,6 +254,25 @@ class SensorNode:
         self._publisher: Publisher | None = None  # the untiled key's
         self._tile_publishers: dict[str, Publisher] = {}  # tile keys', declared as tilings come
         self._events_pub: Publisher | None = None
+        self._setup_wireless(seed)
+
+    def _setup_wireless(self, seed: int | None) -> None:
+        w = self.cfg.wireless
+        tag = zlib.crc32(self.node_id.encode())  # a per-node stream, stable across runs
+        base = self.cfg.world.seed if seed is None else seed
+        self.schedule: FiringSchedule | None = None
+        self.crosstalk: Crosstalk | None = None
+        if w.crosstalk or w.schedule != "none":
+            overlaps = ConeOverlaps.of(self.grid, scenario_sensors(self.cfg))  # whole layout
+            self.schedule = FiringSchedule.of(w.schedule, overlaps, self.cfg.nodes.rate_hz)
+            if w.crosstalk:
+                self.crosstalk = Crosstalk(overlaps, self.share, w.crosstalk_prob,
+                                           direct=w.crosstalk_direct, seed=[w.seed, base, tag, 1])
+        self.link: RadioLink | None = None
+        if w.link_loss > 0 or w.link_delay_s > 0 or w.link_jitter_s > 0:
+            self.link = RadioLink(w.link_loss, w.link_delay_s, w.link_jitter_s, seed=[w.seed, base, tag, 2])
+        self._sender: DelayedSender | None = None
+        self._reflectors_stale = True
 
     def _cone_bbox(self) -> np.ndarray:
         return ConeFootprints.of(self.grid, self.sensors, self.cfg.sensor_model, count_cover=False).bbox
@@ -400,21 +479,69 @@ class SensorNode:
                              scenario_t=float(ev.t), stamp=now)
             self._put(self._events_pub, msg.to_bytes())
             log.info("%s: t=%.2fs obstacle %s %s", self.node_id, t, ev.obstacle_id, ev.op)
-        readings = self.sonar.read(geometry)
-        sent = np.flatnonzero(readings.sent)
-        self.counters.readings_dropped_sim += len(self.sensors) - sent.size
+        if events:
+            self._reflectors_stale = True
+        readings, fired = self._read(geometry, t)
+        sent = fired[readings.sent]
+        self.counters.readings_dropped_sim += fired.size - sent.size
         ids = self.sensors.ids[sent]
         seqs = self.seq[sent]
         self.seq[sent] += 1
-        ranges = readings.ranges[sent]
+        ranges = readings.ranges[readings.sent]
         stamps = np.full(sent.size, now)
         for batch in self.batches(ids, seqs, stamps, ranges, sent):
             pub = self._publisher if batch.route == UNTILED else self._tile_publisher(batch.key)
-            self._put(pub, batch.payload)
+            self._transmit(pub, batch, now)
             self.counters.batches_sent += 1
         self.counters.readings_sent += int(sent.size)
         self.counters.rounds += 1
         return int(sent.size)
+
+    def _read(self, geometry, t: float):
+        """This tick's readings and the positions (among the hosted sensors) of those read: all,
+        or with a firing schedule the current slot's; crosstalk applied when configured."""
+        if self.schedule is None:
+            return self.sonar.read(geometry), np.arange(len(self.sensors))
+        firing = self.schedule.firing(self.schedule.slot_at(t))
+        fired = np.flatnonzero(firing[self.share])
+        xt = self.crosstalk
+        if xt is None:
+            return self.sonar.read(geometry, index=fired), fired
+        if self._reflectors_stale:
+            with self._world_lock:
+                xt.set_reflectors(self.world.rasterize())
+            self._reflectors_stale = False
+        before = xt.heard
+        readings = self.sonar.read(geometry, index=fired,
+                                   first_echo=lambda true_m: xt.first_echo_m(true_m, firing, fired))
+        self.counters.readings_crosstalk += xt.heard - before
+        return readings, fired
+
+    def _transmit(self, pub: Publisher | None, batch: Batch, now: float) -> None:
+        """Publish a batch over the simulated link: at once, later, or never (a seq gap)."""
+        if self.link is None:
+            self._put(pub, batch.payload)
+            return
+        fate = self.link.send(1, now)
+        if not fate.delivered[0]:
+            self.counters.batches_lost_link += 1
+            self.counters.readings_lost_link += batch.n_readings
+            return
+        if self.link.immediate:
+            self._put(pub, batch.payload)
+            return
+        if pub is None:
+            raise RuntimeError(f"{self.node_id}: tick() before start()")
+        if self._sender is None:
+            self._sender = DelayedSender(self.node_id)
+        self._sender.schedule(float(fate.arrival_s[0]), pub, batch.payload)
+
+    def close_radio(self) -> None:
+        """Let the batches still in flight on a late link go out, then stop its thread."""
+        if self._sender is not None:
+            w = self.cfg.wireless
+            self._sender.close(w.link_delay_s + w.link_jitter_s + 1.0)
+            self._sender = None
 
     def _put(self, pub: Publisher | None, payload: bytes) -> None:
         if pub is None:
@@ -447,4 +574,5 @@ class SensorNode:
                     stop.wait(delay)
                 else:
                     next_t = time.monotonic()  # overrun: do not try to catch up in a burst
+        self.close_radio()
         return self.counters

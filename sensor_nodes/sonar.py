@@ -3,7 +3,8 @@
 Theory of operation
 -------------------
 The true range of every sensor is the exact first hit inside its cone
-(:func:`wsn_common.cone_geometry.first_hit_distance`). One reading then goes through, in
+(:func:`wsn_common.cone_geometry.first_hit_distance`); with crosstalk (docs/WIRELESS.md) a
+neighbour's pulse may come first (``read(first_echo=...)``). One reading then goes through, in
 order (``SensorModelConfig`` fields):
 
 1. **dropout** (``dropout_prob``): the reading is not sent at all (``sent`` False);
@@ -21,6 +22,7 @@ the sensors out should each seed their own simulator, e.g. with ``[world.seed, n
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -78,7 +80,8 @@ class SonarSimulator:
         self.model = model
         self._rng = np.random.default_rng(seed)
 
-    def read(self, geometry: WorldGeometry, t: float | None = None, index=None) -> SonarReadings:
+    def read(self, geometry: WorldGeometry, t: float | None = None, index=None,
+             first_echo: Callable[[np.ndarray], np.ndarray] | None = None) -> SonarReadings:
         """Read all sensors (or ``index``: positions into ``self.sensors``) once.
 
         Parameters
@@ -89,6 +92,10 @@ class SonarSimulator:
             Scenario time, seconds, copied into the result.
         index : array_like of int, optional
             Positions (not ids) of the sensors to read; default all, in order.
+        first_echo : callable, optional
+            Maps the exact first hits of the sensors read to the range of the first echo each
+            hears (``sensor_nodes.crosstalk.Crosstalk.first_echo_m``: another sensor's pulse may
+            come first); the error model then applies to that. ``true_m`` stays the exact hit.
 
         Returns
         -------
@@ -98,7 +105,8 @@ class SonarSimulator:
         if index is not None:
             sensors = sensors.subset(np.asarray(index, dtype=np.int64))
         true_m = first_hit_distance(sensors, geometry)
-        ranges, sent = self.corrupt(true_m, sensors.max_range_m)
+        heard_m = true_m if first_echo is None else first_echo(true_m)
+        ranges, sent = self.corrupt(heard_m, sensors.max_range_m)
         return SonarReadings(ids=np.asarray(sensors.ids, dtype=np.int64), ranges=ranges, sent=sent,
                              true_m=true_m, t=t)
 

@@ -33,7 +33,9 @@ PURE_MODULES = ("sensor_nodes.sonar", "sensor_nodes.routing", "robot_client.kine
                 "robot_client.follower", "robot_client.local_nav", "robot_client.keep_clear",
                 "sensor_nodes.robots", "ccd_server.tools.fleet_sim", "ccd_server.viewer.state",
                 "ccd_server.viewer.keyclass", "ccd_server.viewer.web_raster", "ccd_server.viewer.web_scene",
-                "ccd_server.viewer.web_actions")
+                "ccd_server.viewer.web_actions", "sensor_nodes.crosstalk", "sensor_nodes.firing_schedule",
+                "sensor_nodes.radio_link", "ccd_server.tools.experiment2", "ccd_server.tools.experiment2_layouts",
+                "ccd_server.tools.experiment2_stats")
 IMPURE_PREFIXES = ("wsn_common.io",)
 FORBIDDEN_IN_PURE = ("zenoh", "asyncio", "wsn_common.io", "ccd_server.service")
 CCD_SUBPACKAGES = ("mapping", "planning", "fleet", "service", "tools")
