@@ -134,6 +134,19 @@ def disc_mask(core: MapCore, cx: float, cy: float, radius: float) -> np.ndarray:
     return np.hypot(X - cx, Y - cy) <= radius
 
 
+def test_a_robot_standing_from_the_start_clears_the_log_odds_baseline_in_front_of_it(core):
+    """The baseline gets what the fuzzy map gets: a robot-explained echo is free space up to it,
+    so a baseline map used for planning does not keep the robot's own start boxed in."""
+    core.set_robot_discs(np.array([ROBOT]))
+    r = robot_ranges(core)
+    feed_rounds(core, r, 3)  # the robot was there before any other reading
+    in_front = disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + 0.08) & ~disc_mask(core, *ROBOT)
+    at_robot = disc_mask(core, ROBOT[0], ROBOT[1], ROBOT[2] + CFG.sensor_model.delta_r_m)
+    assert core.logodds.logodds[in_front].min() < 0.0
+    assert core.logodds.logodds[at_robot].max() <= 0.0
+    assert_accounting(core)
+
+
 def test_robot_echoes_are_filtered_and_leave_no_occupied_evidence(core):
     n = len(core.sensors)
     feed_rounds(core, np.full(n, np.nan), 3)  # an empty world first: free space everywhere

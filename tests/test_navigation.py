@@ -156,6 +156,19 @@ def test_unchanged_map_gives_only_refresh_keep_alives():
     assert only(nav.due(t1 + REFRESH_S + 1e-9, 2)).plan_id == first.plan_id
 
 
+def test_a_goal_re_sent_unchanged_is_answered_with_the_current_plan_not_a_new_search():
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))
+    first = only(nav.due(1.0, 1))
+    planner = nav.robots["a"].planner
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]))  # the robot's plans went stale: it re-sends
+    again = only(nav.due(1.0 + STEP_S, 1))  # at once, not after the keep-alive period
+    assert again.reason == "refresh" and again.plan_id == first.plan_id
+    assert nav.robots["a"].planner is planner
+    nav.set_goal("a", Goal(x=GOAL[0], y=START[1] + 0.3))  # a different goal is a new search
+    assert only(nav.due(1.0 + 2 * STEP_S, 1)).reason == "new_goal"
+
+
 def test_a_cheaper_way_opening_elsewhere_gives_cheaper_path():
     S, U = free_map()
     S[box(0.72, 0.0, 0.78, 0.8)] = 0.0  # wall open at the top: a detour

@@ -4,7 +4,7 @@ Theory of operation. The transport hands the map service bursts of ``(node_id, p
 reading batches faster than the map may be able to apply them. ``ReadingBacklog`` queues them
 in arrival order and applies them to a ``MapCore`` in steps of about
 ``max_readings_per_step`` readings, so the service can yield to its event loop (queries,
-expiry, navigation) between steps. Two bounds protect memory:
+expiry, navigation) between steps. Bounds and an order of shedding protect memory and freshness:
 
 - ``max_pending_readings`` (normal overload): beyond it the **oldest** batches are shed, except
   a node's newest queued batch (every node keeps its freshest readings). Fresh
@@ -13,6 +13,16 @@ expiry, navigation) between steps. Two bounds protect memory:
 - ``max_age_s`` (latency): batches queued longer than this are shed the same way, oldest first,
   so under a flood the map follows the newest readings and the loop's time goes to liveliness,
   status and plans rather than to a backlog of the past (``shed_older_than``).
+- ``latest_first`` (overload, freshness): when a step cannot take everything queued, every
+  batch that a newer queued batch of the same *stream* supersedes is shed first (a stream: one
+  node's batches over the same sensors, told apart by their headers and first and last sensor
+  ids; a node that publishes whole rounds is one stream). So under a flood a step applies the
+  newest readings of every sensor, not the oldest that are still within ``max_age_s``: with FIFO
+  the readings applied were always about ``max_age_s`` old, and an obstacle reached the map,
+  and the plans, that much later. The newest batch of a stream takes its stream's place in the
+  queue (that of its oldest batch), so streams are served in turn and none is starved by its
+  own newer batches. Shed before the newer batch is applied, the superseded readings advance
+  the sequence numbers: they are ``dropped``, never ``lost`` or ``rejected``.
 - the transport's hard bound on queued samples (the loop is not draining at all): the
   **newest** batch is refused (``refuse``). Its sequence numbers cannot be taken into account
   (older readings are still queued), so the gap it leaves is counted as ``lost`` as well.
@@ -33,11 +43,12 @@ raster, the cones and the machine's load).
 from __future__ import annotations
 
 import collections
-from collections.abc import Callable, Sequence
+import struct
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 
 from ccd_server.mapping.map_core import MapCore
-from wsn_common.protocol import peek_reading_count
+from wsn_common.protocol import READING_SIZE, READINGS_HEADER_SIZE, peek_reading_count
 from wsn_common.regions import DirtyRegion
 
 Batch = tuple[str, bytes]
@@ -53,10 +64,29 @@ class BacklogCounters:
     batches_shed: int = 0   # oldest batches dropped beyond ``max_pending_readings`` or at shutdown
     batches_refused: int = 0  # newest batches refused by the transport's hard bound
     batches_aged: int = 0   # of batches_shed: shed because they waited longer than max_age_s
+    batches_superseded: int = 0  # of batches_shed: a newer batch of the same stream was queued (latest_first)
 
 
 def _count(payload: bytes) -> int:
     return peek_reading_count(payload) or 0
+
+
+_SENSOR_ID = struct.Struct("<I")  # a record's first field (protocol.READING_DTYPE)
+
+
+def stream_of(node_id: str, payload: bytes) -> Hashable:
+    """The stream a batch belongs to: its node, its reading count and its first and last sensor
+    ids, read from the bytes without decoding. Two batches of one stream cover the same sensors
+    (a node sends its share, or each tile's part of it, every round), so the newer supersedes the
+    older. A batch without a readable header is its node's garbage stream: the newer garbage
+    supersedes the older (still counted, as ``malformed_batch``), and a node cannot make its
+    garbage unsheddable by varying it."""
+    n = _count(payload)
+    if n == 0:
+        return (node_id,)
+    first = _SENSOR_ID.unpack_from(payload, READINGS_HEADER_SIZE)[0]
+    last = _SENSOR_ID.unpack_from(payload, READINGS_HEADER_SIZE + (n - 1) * READING_SIZE)[0]
+    return (node_id, n, first, last)
 
 
 class ReadingBacklog:
@@ -71,19 +101,26 @@ class ReadingBacklog:
     max_readings_per_step
         A step takes whole batches until it holds at least this many readings (a batch is
         never split, so a step takes at least one batch).
+    max_age_s
+        Batches queued longer than this are shed (``shed_older_than``).
+    latest_first
+        A step that cannot take everything queued first sheds the superseded batches (see the
+        module docstring); off: plain FIFO within the bounds.
     """
 
     def __init__(self, core: MapCore, *, max_pending_readings: int, max_readings_per_step: int,
-                 max_age_s: float = float("inf")) -> None:
+                 max_age_s: float = float("inf"), latest_first: bool = False) -> None:
         self.core = core
         self.max_pending_readings = max_pending_readings
         self.max_readings_per_step = max_readings_per_step
         self.max_age_s = max_age_s
+        self.latest_first = latest_first
         self.counters = BacklogCounters()
         self._queue: collections.deque[Batch] = collections.deque()
         self._arrived: collections.deque[float] = collections.deque()  # arrival time of each queued batch
         self._queued_readings = 0
         self._per_node: collections.Counter[str] = collections.Counter()  # queued batches by node
+        self.last_step_readings = 0  # readings (by header) the last step handed to the core
 
     @property
     def pending_batches(self) -> int:
@@ -96,7 +133,8 @@ class ReadingBacklog:
 
     @property
     def oldest_arrival(self) -> float | None:
-        """When the oldest queued batch arrived (the caller's clock), None when empty."""
+        """When the batch at the head of the queue arrived (the caller's clock), None when empty:
+        the oldest, unless ``shed_superseded`` put a stream's newest batch in its stream's place."""
         return self._arrived[0] if self._arrived else None
 
     def push(self, batches: list[Batch], now: float = 0.0) -> None:
@@ -115,7 +153,8 @@ class ReadingBacklog:
 
     def shed_older_than(self, now: float) -> int:
         """Shed (as dropped) the batches that arrived more than ``max_age_s`` before ``now``,
-        oldest first, keeping the newest batch; returns how many were shed."""
+        from the head of the queue (oldest first), keeping every node's newest batch; returns
+        how many were shed."""
         cutoff = now - self.max_age_s
         if not self._arrived or self._arrived[0] >= cutoff:
             return 0
@@ -141,6 +180,33 @@ class ReadingBacklog:
         self._drop(shed)
         return len(shed)
 
+    def shed_superseded(self) -> int:
+        """Shed (as dropped) every queued batch a newer queued batch of its stream (``stream_of``)
+        supersedes; each stream's newest batch moves to its stream's place in the queue (that of
+        its oldest batch), so the streams keep their turn. Returns how many were shed."""
+        streams = [stream_of(node_id, payload) for node_id, payload in self._queue]
+        newest = {key: i for i, key in enumerate(streams)}  # the last index of every stream
+        if len(newest) == len(streams):
+            return 0
+        items, arrived = list(self._queue), list(self._arrived)
+        order: list[int] = []  # the kept batches, in the order of their streams' oldest batch
+        shed: list[Batch] = []
+        seen: set[Hashable] = set()
+        for i, key in enumerate(streams):
+            if key not in seen:
+                seen.add(key)
+                order.append(newest[key])
+            if newest[key] != i:
+                shed.append(items[i])
+        self._queue = collections.deque(items[i] for i in order)
+        self._arrived = collections.deque(arrived[i] for i in order)
+        for node_id, payload in shed:
+            self._drop_node_count(node_id)
+            self._queued_readings -= _count(payload)
+        self.counters.batches_superseded += len(shed)
+        self._drop(shed)  # oldest first, before the newer batches are applied
+        return len(shed)
+
     def refuse(self, node_id: str, payload: bytes) -> None:
         """A batch the transport could not even queue (newer than everything pending): dropped,
         its sequence numbers not taken into account (the gap shows as ``lost`` later)."""
@@ -150,8 +216,11 @@ class ReadingBacklog:
 
     def step(self, max_readings: int | None = None) -> DirtyRegion:
         """Apply the oldest batches, about ``max_readings`` readings (at most, and by default,
-        ``max_readings_per_step``); the map's change."""
+        ``max_readings_per_step``); the map's change. With ``latest_first``, a step that cannot
+        take everything first sheds the superseded batches (``shed_superseded``)."""
         limit = self.max_readings_per_step if max_readings is None else min(max_readings, self.max_readings_per_step)
+        if self.latest_first and self._queued_readings > limit:
+            self.shed_superseded()
         head: list[Batch] = []
         n = 0
         while self._queue and n < limit:
@@ -161,6 +230,7 @@ class ReadingBacklog:
             head.append(item)
             n += _count(item[1])
         self._queued_readings -= n
+        self.last_step_readings = n  # what the step sizer learns from (not what was shed before it)
         return self._through_core(lambda: self.core.on_batches(head))
 
     def shutdown(self, unread: Sequence[Batch] = ()) -> None:
@@ -182,16 +252,26 @@ class ReadingBacklog:
         return item
 
     def _drop(self, shed: list[Batch]) -> None:
-        """Count ``shed`` (oldest first) as dropped, node by node in one call each (cheap: a
-        flood sheds thousands of batches a second)."""
+        """Count ``shed`` (oldest first) as dropped, node by node (cheap: a flood sheds
+        thousands of batches a second). Only the newest shed batch of each stream advances the
+        sequence numbers (the registry keeps a sensor's highest, so the older ones would not
+        move it): the others are counted from their headers, without decoding. Every shed batch
+        is older than anything of its stream still queued, so nothing applied later is counted
+        as lost or rejected as stale."""
         if not shed:
             return
         self.counters.batches_shed += len(shed)
-        by_node: dict[str, list[bytes]] = {}
-        for node_id, payload in shed:
-            by_node.setdefault(node_id, []).append(payload)
-        for node_id, payloads in by_node.items():
-            self._through_core(lambda: self.core.drop_batches(node_id, payloads))
+        newest: dict[Hashable, int] = {}
+        for i, (node_id, payload) in enumerate(shed):
+            newest[stream_of(node_id, payload)] = i
+        advancing = set(newest.values())
+        by_node: dict[str, tuple[list[bytes], list[bytes]]] = {}
+        for i, (node_id, payload) in enumerate(shed):
+            by_node.setdefault(node_id, ([], []))[i in advancing].append(payload)
+        for node_id, (counted, advance) in by_node.items():
+            if counted:
+                self._through_core(lambda: self.core.drop_batches(node_id, counted, advance_seq=False))
+            self._through_core(lambda: self.core.drop_batches(node_id, advance))  # never empty
 
     def _drop_node_count(self, node_id: str) -> None:
         left = self._per_node[node_id] - 1
@@ -239,4 +319,4 @@ class StepSizer:
         self._size = int(max(1, min(ideal, self.max_readings, self._size * self.growth)))
 
 
-__all__ = ["Batch", "BacklogCounters", "ReadingBacklog", "StepSizer"]
+__all__ = ["Batch", "BacklogCounters", "ReadingBacklog", "StepSizer", "stream_of"]

@@ -38,7 +38,11 @@ def _logodds_kernel(sensor_index, ranges, offsets, rho, points, max_range, dr, l
         s = sensor_index[i]
         r = ranges[i]
         echo = not math.isnan(r)
-        if not echo:
+        free_only = echo and math.copysign(1.0, r) < 0.0  # -r (-0.0 too): free up to the echo, no band
+        if free_only:
+            r = -r
+            stop = r - dr
+        elif not echo:
             stop = max_range[s]
         else:
             stop = r + dr
@@ -46,7 +50,7 @@ def _logodds_kernel(sensor_index, ranges, offsets, rho, points, max_range, dr, l
             rh = rho[k]
             if rh >= stop:
                 break
-            if not echo or rh < r - dr:
+            if not echo or free_only or rh < r - dr:
                 step = l_free
             elif rh > r - dr:
                 step = l_occ
@@ -87,7 +91,9 @@ class LogOddsGrid:
         Parameters
         ----------
         sensor_index : (k,) int, positions into the SensorArray.
-        ranges : (k,) float, metres; NaN = no echo.
+        ranges : (k,) float, metres; NaN = no echo; a negative range -r is free space in front
+            of an echo at r with no occupied band (an echo the CCD knows is a robot's), as in
+            ``FuzzyMap.apply``.
         """
         idx = np.ascontiguousarray(sensor_index, dtype=np.int64).ravel()
         rng = np.ascontiguousarray(ranges, dtype=np.float64).ravel()

@@ -15,8 +15,10 @@ merged maps are bitwise equal in any merge order. There is no float drift to cla
 
 Each sensor owns a ring buffer of its last ``window_readings`` readings (range, stamp). A reading
 enters by adding its contribution over its cone and leaves -- when the window is full, when it is
-older than ``window_s``, when the sensor's range jumps by more than ``drop_on_jump_m`` (then its
-whole older window goes), or when the sensor is forgotten -- by subtracting the same
+older than ``window_s``, when the sensor's readings change (``_must_drop``: an echo nearer than
+its whole window by ``drop_on_closer_m`` at once, a jump farther by ``drop_on_jump_m`` once the
+next reading confirms it; then its whole older window goes), or when the sensor is forgotten --
+by subtracting the same
 contribution, recomputed from the stored range. Within one ``apply`` batch each sensor's readings
 keep their order; readings of different sensors commute (their windows are independent and the
 sums associative), so a batch is swept in spatial order for cache locality.
@@ -72,7 +74,7 @@ def fixed_point_scale(max_contribution: float, max_terms: int) -> float:
 # ---- compiled kernels ------------------------------------------------------------------------
 # st   = (t (n_points, 2) int64, ring_r (n, W), ring_t (n, W), head (n,), fill (n,))
 # cone = (offsets, points, rho, weight, front, max_range, inv_off, inv_ent, owner, bbox)
-# par  = (k_e, k_o, delta_r, lam, window_s, jump_m or _NO_JUMP, scale)
+# par  = (k_e, k_o, delta_r, lam, window_s, jump_m or _NO_JUMP, scale); closer_m or _NO_JUMP apart
 
 @njit(cache=True)
 def _phi(mu, union, lam):
@@ -255,8 +257,66 @@ def _jumped(last, r, jump, max_range, dr):
     return abs(last - r) > jump
 
 
+@njit(cache=True)
+def _farther(a, b, jump, max_range, dr):
+    """Range ``b`` is a jump farther than ``a``: an echo vanishing (unless it was within ``dr``
+    of the maximum range), or an echo more than ``jump`` longer."""
+    if math.isnan(b):
+        return not math.isnan(a) and max_range - a > dr
+    if math.isnan(a):
+        return False
+    return b - a > jump
+
+
+@njit(cache=True)
+def _closer_than_window(ring_r, s, h, f, r, closer, max_range):
+    """A new obstacle in front of everything the window saw: echo ``r`` is nearer than the
+    nearest range of the sensor's window (no echo counting as the maximum range, ``-r`` as r)
+    by more than ``closer``. Noise scatters the window around the true range and its minimum
+    already sits ~2 sigma below it, so a new echo below that minimum by ``closer`` (~2 sigma)
+    is ~4 sigma out; multipath only lengthens echoes and cannot move the minimum down."""
+    w_len = ring_r.shape[1]
+    near = max_range
+    for slot in range(f):
+        x = ring_r[s, (h + slot) % w_len]
+        if not math.isnan(x):
+            near = min(near, abs(x))
+    return r < near - closer
+
+
+@njit(cache=True)
+def _must_drop(ring_r, s, h, f, r, max_range, dr, jump, closer):
+    """Whether sensor ``s``'s window (head ``h``, ``f`` > 0 readings) goes before reading ``r``
+    enters it. Scalars and one array only: a small kernel's array arguments cost numba
+    reference counting on every call.
+
+    ``closer`` disabled: every jump at once (``_jumped`` between the newest reading and ``r``).
+    Else a nearer echo drops at once (``_closer_than_window``: a new obstacle is unsafe after one
+    reading), while a farther one (an obstacle gone) drops only once confirmed: the newest
+    reading jumped farther from the one before it and ``r`` agrees with it. A single multipath
+    echo (too long, then normal again) so costs no history. A window of one reading is dropped
+    at the first farther jump; robot-explained ranges (``-r``) follow ``_jumped`` at once.
+    """
+    w_len = ring_r.shape[1]
+    last = ring_r[s, (h + f - 1) % w_len]
+    if closer < 0.0:
+        return _jumped(last, r, jump, max_range, dr)
+    pos_r = math.isnan(r) or math.copysign(1.0, r) > 0.0
+    pos_last = math.isnan(last) or math.copysign(1.0, last) > 0.0
+    if not (pos_r and pos_last):
+        return _jumped(last, r, jump, max_range, dr)
+    if not math.isnan(r) and _closer_than_window(ring_r, s, h, f, r, closer, max_range):
+        return True
+    if f == 1:
+        return _farther(last, r, jump, max_range, dr)
+    prev = ring_r[s, (h + f - 2) % w_len]
+    if not (math.isnan(prev) or math.copysign(1.0, prev) > 0.0):
+        return False
+    return _farther(prev, last, jump, max_range, dr) and not _jumped(last, r, jump, max_range, dr)
+
+
 @njit(cache=True, nogil=True)  # Zenoh's threads keep receiving meanwhile
-def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, acc):
+def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, closer, acc):
     """Apply readings in order; returns how many readings entered or left windows."""
     ring_r, ring_t, head, fill = st[1], st[2], st[3], st[4]
     window_s, jump = par[4], par[5]
@@ -270,8 +330,7 @@ def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, acc):
             _pop_oldest(s, union, st, cone, par)
             changes += 1
         if jump >= 0.0 and fill[s] > 0:
-            last = ring_r[s, (head[s] + fill[s] - 1) % w_len]
-            if _jumped(last, r, jump, cone[5][s], par[2]):
+            if _must_drop(ring_r, s, head[s], fill[s], r, cone[5][s], par[2], jump, closer):
                 while fill[s] > 0:
                     _pop_oldest(s, union, st, cone, par)
                     changes += 1
@@ -414,6 +473,7 @@ class FuzzyMap(_WindowedMapViews):
         self._cone = (c.offsets, points, c.rho, c.weight, front, c.max_range_m,
                       inv_off, inv_ent, owner, c.bbox)
         jump = _NO_JUMP if aggregation.drop_on_jump_m is None else float(aggregation.drop_on_jump_m)
+        self._closer = _NO_JUMP if aggregation.drop_on_closer_m is None else float(aggregation.drop_on_closer_m)
         self._par = (float(model.k_e), float(model.k_o), float(model.delta_r_m), float(lam),
                      float(aggregation.window_s), jump, self.scale)
         # apply() sweeps a batch in horizontal bands, left to right (cache locality)
@@ -479,7 +539,7 @@ class FuzzyMap(_WindowedMapViews):
             order = np.argsort(rank, kind="stable")
             idx, rng, stp = idx[order], rng[order], stp[order]
         acc = self._acc()
-        changes = _apply_kernel(idx, rng, stp, self._union, self._state(), self._cone, self._par, acc)
+        changes = _apply_kernel(idx, rng, stp, self._union, self._state(), self._cone, self._par, self._closer, acc)
         return self._finish(changes, acc)
 
     def _drop(self, idx: np.ndarray, cutoff: float) -> DirtyRegion:
@@ -639,6 +699,36 @@ class ReferenceFuzzyMap(_WindowedMapViews):
         r, _ = self.windows[s].popleft()
         self._add(s, r, -1.0)
 
+    def _must_drop(self, s: int, r: float, win: deque) -> bool:
+        """The rule of the kernel's ``_must_drop``, in plain Python."""
+        agg, max_range, dr = self.aggregation, float(self.cones.max_range_m[s]), self.model.delta_r_m
+        jump = float(agg.drop_on_jump_m)  # type: ignore[arg-type]  # checked by the caller
+
+        def jumped(a: float, b: float) -> bool:
+            if math.isnan(a) != math.isnan(b):
+                return max_range - (a if math.isnan(b) else b) > dr
+            return not math.isnan(a) and abs(a - b) > jump
+
+        def farther(a: float, b: float) -> bool:
+            if math.isnan(b):
+                return not math.isnan(a) and max_range - a > dr
+            return not math.isnan(a) and b - a > jump
+
+        def positive(x: float) -> bool:
+            return math.isnan(x) or math.copysign(1.0, x) > 0
+
+        last = win[-1][0]
+        if agg.drop_on_closer_m is None or not (positive(r) and positive(last)):
+            return jumped(last, r)
+        if not math.isnan(r):
+            near = min([abs(x) for x, _ in win if not math.isnan(x)] + [max_range])
+            if r < near - agg.drop_on_closer_m:
+                return True
+        if len(win) == 1:
+            return farther(last, r)
+        prev = win[-2][0]
+        return positive(prev) and farther(prev, last) and not jumped(last, r)
+
     def apply(self, sensor_index, ranges, stamps) -> DirtyRegion:
         idx, rng, stp = _check_readings(len(self.sensors), sensor_index, ranges, stamps)
         agg = self.aggregation
@@ -647,16 +737,9 @@ class ReferenceFuzzyMap(_WindowedMapViews):
             win = self.windows[s]
             while win and win[0][1] < t - agg.window_s:
                 self._pop(s)
-            if win and agg.drop_on_jump_m is not None:  # the rule of _jumped, in plain Python
-                last = win[-1][0]
-                if math.isnan(last) != math.isnan(r):
-                    echo = last if math.isnan(r) else r
-                    jumped = float(self.cones.max_range_m[s]) - echo > self.model.delta_r_m
-                else:
-                    jumped = not math.isnan(r) and abs(last - r) > agg.drop_on_jump_m
-                if jumped:
-                    while win:
-                        self._pop(s)
+            if win and agg.drop_on_jump_m is not None and self._must_drop(s, r, win):
+                while win:
+                    self._pop(s)
             if len(win) == agg.window_readings:
                 self._pop(s)
             win.append((r, t))

@@ -92,6 +92,13 @@ class MapCore:
         self.counters = Counters()
         self.truth = np.zeros(self.grid.shape, dtype=np.uint8)
         self.robot_discs = np.zeros((0, 3))
+        # per sensor, its window as it was before an applied reading last dropped it (its newest
+        # range, fill and the dropping reading's stamp; fill 0 = none): ``_robot_readings``
+        # restores it when that reading turns out to be a robot's own echo (``_note_drops``)
+        n = len(self.sensors)
+        self._pre_drop_range = np.full(n, np.nan)
+        self._pre_drop_fill = np.zeros(n, dtype=np.int64)
+        self._pre_drop_t = np.full(n, -np.inf)
         self.started = time.time()
 
     @property
@@ -110,15 +117,18 @@ class MapCore:
             log.info("node %s: %d sensors accepted", ann.node_id, len(res.accepted))
         return res
 
-    def on_node_alive(self, node_id: str) -> None:
+    def on_node_alive(self, node_id: str) -> AnnounceResult | None:
+        """The node's token appeared; the result of its announcement kept aside, if any."""
         res = self.registry.node_alive(node_id)
         if res is not None and res.accepted:
             log.info("node %s: %d sensors accepted (announced before its token)", node_id, len(res.accepted))
+        return res
 
     def on_node_dead(self, node_id: str) -> DirtyRegion:
         """Forget a dead node's sensors: their area returns to indeterminate, never stays safe."""
         idx = self.registry.node_dead(node_id)
         log.warning("node %s is gone: forgetting %d sensors", node_id, idx.size)
+        self._pre_drop_fill[idx] = 0
         return self.map.forget(idx) if idx.size else DirtyRegion.none()
 
     # ---- readings --------------------------------------------------------------------------------
@@ -143,11 +153,12 @@ class MapCore:
         if advance_seq:
             self.registry.skip(node_id, records)
 
-    def drop_batches(self, node_id: str, payloads: list[bytes]) -> None:
-        """``drop_batch`` (with ``advance_seq``) for many batches of one node at once, oldest
-        first: under a flood the CCD sheds thousands of batches a second, so the well-formed
-        ones are read as one array and the sequence numbers advanced in one call (per batch,
-        decoding and skipping cost several times what receiving it did)."""
+    def drop_batches(self, node_id: str, payloads: list[bytes], *, advance_seq: bool = True) -> None:
+        """``drop_batch`` for many batches of one node at once, oldest first: under a flood the
+        CCD sheds thousands of batches a second, so the well-formed ones are read as one array
+        and the sequence numbers advanced in one call (per batch, decoding and skipping cost
+        several times what receiving it did). Without ``advance_seq`` they are only counted:
+        the caller advances the sequence numbers with a newer shed batch of the same sensors."""
         good: list[memoryview] = []
         for payload in payloads:
             n = peek_reading_count(payload)
@@ -158,11 +169,12 @@ class MapCore:
                 good.append(memoryview(payload)[READINGS_HEADER_SIZE:])
         if not good:
             return
-        records = np.frombuffer(b"".join(good), dtype=READING_DTYPE)
+        n = sum(len(g) for g in good) // READING_SIZE
         self.counters.batches += len(good)
-        self.counters.received += int(records.shape[0])
-        self.counters.dropped += int(records.shape[0])
-        self.registry.skip(node_id, records)
+        self.counters.received += n
+        self.counters.dropped += n
+        if advance_seq:
+            self.registry.skip(node_id, np.frombuffer(b"".join(good), dtype=READING_DTYPE))
 
     def on_batches(self, batches: list[tuple[str, bytes]]) -> DirtyRegion:
         """Decode, validate, filter and apply a burst of ``(node_id, payload)`` batches.
@@ -219,10 +231,12 @@ class MapCore:
             held, dirty = self._robot_readings(idx, rng, stp, expected, explained)
             keep = ~held
             rng = np.where(explained, -rng, rng)  # free up to the echo, no occupied arc
-        dirty = dirty.union(self.map.apply(idx[keep], rng[keep], stp[keep]))
-        if self.logodds is not None:
-            real = ~explained
-            self.logodds.apply(idx[real], rng[real])
+        ki, kr, kt = idx[keep], rng[keep], stp[keep]
+        fill_before, last_before = self.map.window_fill(ki), self.map.latest(ki)
+        dirty = dirty.union(self.map.apply(ki, kr, kt))
+        self._note_drops(ki, kt, fill_before, last_before)
+        if self.logodds is not None:  # the same readings; the baseline has no window to hold
+            self.logodds.apply(idx[keep], rng[keep])
         return dirty
 
     def _robot_readings(self, idx: np.ndarray, rng: np.ndarray, stp: np.ndarray,
@@ -253,7 +267,55 @@ class MapCore:
         if held.any():
             self.map.hold(idx[held], stp[held])
         gone = np.unique(s[stale])
-        return held, (self.map.forget(gone) if gone.size else DirtyRegion.none())
+        dirty = self.map.forget(gone) if gone.size else DirtyRegion.none()
+        if gone.size:
+            restored, region = self._restore(sub[stale], s[stale], stp[sub[stale]], expected[sub[stale]])
+            held[restored] = True
+            dirty = dirty.union(region)
+        return held, dirty
+
+    def _note_drops(self, idx: np.ndarray, stp: np.ndarray, fill_before: np.ndarray,
+                    last_before: np.ndarray) -> None:
+        """Remember the windows the readings just applied dropped (a range jump, ``drop_on_jump_m``).
+
+        The nodes put a robot into their world with its first pose, and the CCD's echo filter
+        learns its disc a hop later (a tiled CCD's workers from the coordinator): the readings
+        of that gap are applied as obstacles, and each drops the window of a sonar that saw past
+        the spot the robot now stands on. Without this record that evidence, which ``hold``
+        would have kept, is gone for good, and a robot standing on a cell corner (over four
+        sonars) is left in unknown, unsafe points it cannot drive out of."""
+        if idx.size == 0:
+            return
+        dropped = self.map.window_fill(idx) < fill_before
+        if dropped.any():
+            d = idx[dropped]
+            self._pre_drop_range[d] = last_before[dropped]
+            self._pre_drop_fill[d] = fill_before[dropped]
+            self._pre_drop_t[d] = stp[dropped]
+
+    def _restore(self, pos: np.ndarray, sensors: np.ndarray, stp: np.ndarray,
+                 expected: np.ndarray) -> tuple[np.ndarray, DirtyRegion]:
+        """Of the stale robot-explained readings (``pos`` into the burst), those whose sensor's
+        window a reading dropped at most ``ccd.robot_disc_lag_s`` before (seconds of reading stamps:
+        in the live warehouse a busy coordinator relayed the discs more than 1 s late), when that window saw
+        past the robot (``_note_drops``): the window is refilled with its newest range, as many
+        readings as it held, stamped now; the reading is then held, as it would have been had
+        the disc come in time. Returns the positions restored and the region changed."""
+        margin = self.cfg.ccd.robot_echo_margin_m
+        pre = self._pre_drop_range[sensors]
+        with np.errstate(invalid="ignore"):
+            ok = ((self._pre_drop_fill[sensors] > 0)
+                  & (stp - self._pre_drop_t[sensors] <= self.cfg.ccd.robot_disc_lag_s)
+                  & (np.isnan(pre) | (pre > expected + margin)))
+        if not ok.any():
+            return pos[:0], DirtyRegion.none()
+        s_ok, first = np.unique(sensors[ok], return_index=True)
+        t_ok = stp[ok][first]
+        reps = self._pre_drop_fill[s_ok]
+        region = self.map.apply(np.repeat(s_ok, reps), np.repeat(self._pre_drop_range[s_ok], reps),
+                                np.repeat(t_ok, reps))
+        self._pre_drop_fill[s_ok] = 0
+        return pos[ok], region
 
     def expire(self, now: float) -> DirtyRegion:
         return self.map.expire(now)

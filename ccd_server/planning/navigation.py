@@ -10,7 +10,8 @@ service feeds ``Navigator`` three kinds of input and asks it what to publish:
 - ``set_goal``: a new planner.
 
 ``due(now)`` replans (a cheap D* Lite repair) the robots whose costs changed, at most once per
-``replan_min_interval_s``, and returns a ``PathMsg`` only when the robot should change course:
+``replan_min_interval_s`` unless the change touched the current path's corridor, and returns
+a ``PathMsg`` only when the robot should change course:
 what is left of the current plan crosses a lethal point now, or the repaired path is cheaper
 than it by more than ``cfg.planner.cheaper_fraction`` (``map_changed`` when the change touched
 the current path's corridor, ``cheaper_path`` when it happened elsewhere); for a new goal
@@ -123,6 +124,15 @@ class Navigator:
             if goal.x is None or goal.y is None or not self.grid.contains(goal.x, goal.y):
                 raise PlanningError(f"goal ({goal.x}, {goal.y}) is outside the area")
             gx, gy = goal.x, goal.y
+        if (tr.planner is not None and tr.goal_xy == (float(gx), float(gy))
+                and goal.radius_m in (None, tr.radius_m)):
+            # the robot re-sent the goal it has (goal_resend_s: no plan yet, or its plan went
+            # stale because a busy CCD's keep-alives came late): the search it has answers it, a
+            # no_path is re-examined anyway. Planning afresh on every re-send let 20 robots'
+            # re-sends keep a busy CCD from ever finishing a pass. The robot still hears back
+            # at once: its current message goes out again at the next pass.
+            tr.last_sent_t = -1e18
+            return
         if goal.radius_m is not None:
             tr.radius_m = goal.radius_m
         tr.goal_xy = (float(gx), float(gy))
@@ -340,8 +350,21 @@ class Navigator:
         if region.is_empty:
             return
         sl = region.slices
+        # a dirty region says where readings came and went, not where S or U changed: sonars
+        # that read the same range again add and remove the same bits (a warehouse's rack-face
+        # sonars, every round, all over the floor). Only the points that changed reach the
+        # robots' cost fields (a full-raster refresh per robot per change is what 20 robots on
+        # 500 x 500 cannot afford).
+        same = ((self.S[sl] == S_region) | (np.isnan(self.S[sl]) & np.isnan(S_region))) & \
+               ((self.U[sl] == U_region) | (np.isnan(self.U[sl]) & np.isnan(U_region)))
+        if same.all():
+            return
+        rows = np.flatnonzero(~same.all(axis=1))
+        cols = np.flatnonzero(~same.all(axis=0))
         self.S[sl] = S_region
         self.U[sl] = U_region
+        region = DirtyRegion(region.row0 + int(rows[0]), region.row0 + int(rows[-1]) + 1,
+                             region.col0 + int(cols[0]), region.col0 + int(cols[-1]) + 1)
         for tr in self.robots.values():
             if tr.cost is not None:
                 self._feed(tr, tr.cost.update(self.S, self.U, region))
@@ -421,8 +444,10 @@ class Navigator:
         for tr in self.robots.values():
             self._expire_avoid(tr, now)
             self._reexamine_no_path(tr, now)
+            # the rate bound waits for nothing on the current path: an obstacle on it is
+            # replanned around in the pass that brought it
             if (tr.planner is not None and tr.pose is not None and tr.dirty
-                    and now - tr.last_plan_t >= pc.replan_min_interval_s):
+                    and (now - tr.last_plan_t >= pc.replan_min_interval_s or tr.touched_corridor)):
                 msg = self._replan(tr, now, map_version)
                 if msg is not None:
                     fresh[tr.robot_id] = msg

@@ -34,6 +34,7 @@ import numpy as np
 
 from ccd_server.mapping.backlog import Batch, ReadingBacklog, StepSizer
 from ccd_server.mapping.map_core import MapCore
+from ccd_server.planning.baseline_costs import PlanningMap
 from ccd_server.service.feed_messages import NodeLiveliness, PlacementsArrived
 from ccd_server.service.map_feed import MapFeed
 from wsn_common.config import ScenarioConfig
@@ -55,10 +56,11 @@ class MapCoreFeed(MapFeed):
         self.bus = bus
         self.keys = Keys(cfg.network.prefix)
         self.core = core
+        self.planning = PlanningMap(cfg, core.grid, core.map, core.logodds)  # planner.map.kind
         ccd = cfg.ccd
         self.backlog = ReadingBacklog(core, max_pending_readings=ccd.max_pending_readings,
                                       max_readings_per_step=ccd.max_readings_per_step,
-                                      max_age_s=ccd.max_backlog_age_s)
+                                      max_age_s=ccd.max_backlog_age_s, latest_first=ccd.backlog_latest_first)
         self.steps = StepSizer(ccd.max_step_s, ccd.max_readings_per_step)
         self._readings: AsyncInbox | None = None
         self._control: AsyncInbox | None = None
@@ -66,6 +68,8 @@ class MapCoreFeed(MapFeed):
         self._arrived_readings = 0  # by header, under _arrival_lock
         self._stopped = False
         self._step_scheduled = False
+        self._answered: set[str] = set()  # live nodes whose announcement the core took (not refused)
+        self._asking: dict[str, asyncio.Task] = {}  # per live node: asking for its placements
 
     # ---- start-up and shutdown ---------------------------------------------------------------------
     async def start(self) -> None:
@@ -85,6 +89,9 @@ class MapCoreFeed(MapFeed):
         """Stop the loops; readings still queued, in the inbox or the backlog, are counted as
         dropped, and so are those that arrive later (none go unaccounted)."""
         await self._stop_tasks()
+        for task in self._asking.values():
+            task.cancel()
+        await asyncio.gather(*self._asking.values(), return_exceptions=True)
         with self._arrival_lock:  # from here on a sample is counted by _on_readings_sample itself
             self._stopped = True
             unread = self._readings.close() if self._readings is not None else []  # refusals: _on_refused
@@ -103,7 +110,11 @@ class MapCoreFeed(MapFeed):
         return self.core.version
 
     def sets(self, region: DirtyRegion):
-        return self.core.map.sets(region)
+        """What the navigation plans on (``planner.map.kind``): the fuzzy sets, or a baseline's S and U."""
+        return self.planning.sets(region)
+
+    def _changed(self, dirty: DirtyRegion, *, urgent: bool = False) -> None:
+        super()._changed(self.planning.widen(dirty), urgent=urgent)  # binary: whole cells
 
     def set_robot_discs(self, discs: np.ndarray) -> None:
         self.core.set_robot_discs(discs)
@@ -148,13 +159,12 @@ class MapCoreFeed(MapFeed):
         self._step_scheduled = False
         t0 = time.monotonic()
         self.backlog.shed_older_than(t0)
-        before = self.backlog.pending_readings
         dirty = self.backlog.step(self.steps.size)
-        self.steps.observe(before - self.backlog.pending_readings, time.monotonic() - t0)
+        self.steps.observe(self.backlog.last_step_readings, time.monotonic() - t0)
         if self.backlog.pending_batches:
             self._step_scheduled = True
             self._loop.call_soon(self._apply_step)
-        self._changed(dirty)
+        self._changed(dirty, urgent=not self._step_scheduled)  # nothing queued behind: no reason to wait
 
     # ---- control messages (on the loop) ------------------------------------------------------------
     def _on_control(self, items: list) -> None:
@@ -173,14 +183,48 @@ class MapCoreFeed(MapFeed):
             res = self.core.on_announcement(ann, self.keys.last_segment(msg.key))
             if res.refused is not None:
                 self.guard.count_refused("sensors", res.refused)
+            else:
+                self._answered.add(ann.node_id)
         elif isinstance(msg, NodeLiveliness):
             if msg.alive:
-                self.core.on_node_alive(msg.node_id)
-                self._spawn(self._ask_placements, self.keys.sensors(msg.node_id))
+                res = self.core.on_node_alive(msg.node_id)
+                if res is not None and res.refused is None:
+                    self._answered.add(msg.node_id)  # it announced before its token: taken now
+                self._start_asking(msg.node_id)
             else:
+                self._answered.discard(msg.node_id)
                 self._changed(self.core.on_node_dead(msg.node_id), urgent=True)
         else:
             log.error("no handler for control message %r", msg)
+
+    def _start_asking(self, node_id: str) -> None:
+        task = self._asking.get(node_id)
+        if task is None or task.done():
+            self._asking[node_id] = asyncio.ensure_future(self._ask_until_answered(node_id))
+
+    def _waiting_for(self, node_id: str) -> bool:
+        """The node is alive and the core has taken none of its announcements yet."""
+        return node_id in self.core.registry.alive_nodes and node_id not in self._answered
+
+    async def _ask_until_answered(self, node_id: str) -> None:
+        """Ask a node that appeared for its placements, and again while it is alive and none
+        was taken: one query can miss its deadline on a busy host (``network.query_timeout_s``),
+        and a node publishes its placements once, so without this the map would reject all its
+        readings (``sensor_not_hosted_by_node``) for as long as it lives. The waits double from
+        ``ccd.placement_retry_s[0]`` up to ``[1]``."""
+        wait_s, cap_s = self.cfg.ccd.placement_retry_s
+        key = self.keys.sensors(node_id)
+        try:
+            while True:
+                await self._loop.run_in_executor(None, self._ask_placements, key)
+                await asyncio.sleep(wait_s)  # the replies are handled on the loop meanwhile
+                if not self._waiting_for(node_id):
+                    return
+                log.warning("node %s: no placements taken yet, asking again", node_id)
+                wait_s = min(2.0 * wait_s, cap_s)
+        finally:
+            if self._asking.get(node_id) is asyncio.current_task():
+                del self._asking[node_id]
 
     def _ask_placements(self, selector: str) -> None:
         """Executor: a CCD that starts after the nodes (or a node that just appeared) is asked."""

@@ -1,9 +1,16 @@
 """The CCD's navigation service: poses and goals in, waypoint plans out (asyncio shell).
 
 All planning logic lives in ``navigation.Navigator``; this module only moves messages. Map
-changes are accumulated as one dirty rectangle and handed to the navigator on each tick, so a
-burst of readings costs one cost-field diff, and plans go out at most once per
-``planner.replan_min_interval_s`` per robot.
+changes are accumulated as one dirty rectangle and handed to the navigator on the next pass, so
+a burst of readings costs one cost-field diff. A map change wakes the loop at once (an obstacle
+is replanned around as soon as the map has it, not at the next ``ccd.nav_tick_s``); the tick
+only paces the periodic duties (keep-alives, robot expiry, ``ccd/fleet``). How often a robot is
+replanned is bounded by the navigator (``planner.replan_min_interval_s``, waived for a change
+that touches the robot's current path).
+
+Latency record: each new plan (not a keep-alive) is logged at INFO with when the map change it
+answers reached this service, how long the pass waited for the loop, and how long the cost-field
+diff and the replanning took (``benchmarks/bench_e2e.py`` reads them for its breakdown).
 
 No message can stop it: the robot id is checked at the key (a goal on ``robots/r.odd/goal``
 is refused and counted, never answered on a key that cannot exist), malformed and refused
@@ -96,6 +103,8 @@ class NavService:
         self._last_fleet_t = -1e18
         self._tokens: set[str] = set()  # robots whose liveliness token is up
         self._discs_changed = False
+        self._wake = asyncio.Event()  # set by a map change: run a pass now
+        self._dirty_t: float | None = None  # time.time() of the first change not yet synced
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
@@ -123,7 +132,12 @@ class NavService:
             self._inbox.close()
 
     def _on_map(self, dirty: DirtyRegion) -> None:
+        if dirty.is_empty:
+            return
+        if self._dirty_t is None:
+            self._dirty_t = time.time()
         self._dirty = self._dirty.union(dirty)
+        self._wake.set()
 
     def _on_messages(self, items: list) -> None:
         self._discs_changed = False
@@ -228,6 +242,7 @@ class NavService:
 
     def _sync_map(self) -> None:
         region, self._dirty = self._dirty, DirtyRegion.none()
+        self._dirty_t = None
         if not region.is_empty:
             sets = self.maps.sets(region)
             self.nav.map_changed(region, sets.S, sets.U)
@@ -248,18 +263,30 @@ class NavService:
             self._pubs[rid] = self.bus.publisher(self.keys.robot_path(rid), command=True, json_payload=True)
         return self._pubs[rid]
 
+    async def _wait_for_work(self, tick_s: float) -> None:
+        """Until a map change (``_on_map``) or, at the latest, one tick."""
+        if not self._wake.is_set():
+            try:
+                await asyncio.wait_for(self._wake.wait(), tick_s)
+            except asyncio.TimeoutError:
+                pass
+        self._wake.clear()
+
     async def _loop(self) -> None:
         tick_s = self.cfg.ccd.nav_tick_s
         last_tick = time.monotonic()
         while True:
-            await asyncio.sleep(tick_s)
+            await self._wait_for_work(tick_s)
             tick = time.monotonic()
             stall_s = tick - last_tick - tick_s
             last_tick = tick
             if stall_s > self.cfg.ccd.nav_stall_credit_after_s:  # paused or starved: not the robots' silence
                 self.nav.credit_stall(stall_s)
                 self.stalls_credited_s += stall_s
+            t_pass = time.time()
+            dirty_t = self._dirty_t
             self._sync_map()
+            t_synced = time.time()
             now = time.time()
             gone = self.nav.expire(now)
             if gone:
@@ -268,8 +295,12 @@ class NavService:
                 self.maps.set_robot_discs(self.nav.robot_discs())
                 self._fleet_due = True
             self._publish_fleet(now)
-            for rid, msg in self.nav.due(now, self.maps.version):
+            due = self.nav.due(now, self.maps.version)
+            t_planned = time.time()
+            for rid, msg in due:
                 self._publisher(rid).put(msg.to_bytes())
                 if msg.reason != "refresh":
-                    log.info("robot %s: plan %d (%s) %d waypoints cost %.3f", rid, msg.plan_id,
-                             msg.reason, len(msg.waypoints), msg.cost)
+                    log.info("robot %s: plan %d (%s) %d waypoints cost %.3f; latency: map change at %.6f, "
+                             "pass at %.6f, synced %.6f, planned %.6f, published %.6f", rid, msg.plan_id,
+                             msg.reason, len(msg.waypoints), msg.cost, dirty_t if dirty_t is not None else -1.0,
+                             t_pass, t_synced, t_planned, time.time())
