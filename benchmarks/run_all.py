@@ -25,11 +25,13 @@ from pathlib import Path
 from common import ROOT, fmt, machine_info, machine_line, markdown, say
 
 BENCHMARKS = ["bench_map_kernel", "bench_replan", "bench_ingest", "bench_e2e", "bench_scaleout", "bench_viewer",
-              "bench_security", "bench_load", "bench_fleet"]
+              "bench_security", "bench_load", "bench_fleet", "bench_cone_cost", "bench_warehouse",
+              "bench_warehouse_scale"]
 DEFAULT_OUT = ROOT / "out" / "bench" / "results.json"
 TIMEOUT_S = {"bench_map_kernel": 240, "bench_replan": 240, "bench_ingest": 300, "bench_e2e": 360,
              "bench_scaleout": 300, "bench_viewer": 300, "bench_security": 420,
-             "bench_load": 420, "bench_fleet": 900}
+             "bench_load": 420, "bench_fleet": 900, "bench_cone_cost": 240, "bench_warehouse": 600,
+             "bench_warehouse_scale": 420}
 
 
 def run_one(name: str, quick: bool, tmp: Path) -> dict:
