@@ -13,7 +13,8 @@ BENCH_STAMP := $(VENV)/.installed-bench
 OUT := out
 STATIC_SCENARIOS := paper_static paper_static_literal
 
-.PHONY: demo demo-fleet test bench venv clean figures publish-figures publish-bench chaos
+.PHONY: demo demo-fleet demo-warehouse test bench venv clean figures publish-figures publish-bench chaos \
+	experiment2 wireless
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -37,6 +38,19 @@ ROBOTS ?= 10
 FLEET_SEED ?= 0
 demo-fleet: $(STAMP)
 	$(PY) -m ccd_server.tools.fleet_demo --config configs/fleet.toml --robots $(ROBOTS) --seed $(FLEET_SEED) --out $(OUT)/fleet
+
+# the warehouse live (issue 14): configs/warehouse.toml (tiled CCD, 2 node processes, 10,000 sonars)
+# and 20 robots -> out/warehouse (~4 min)
+demo-warehouse: $(STAMP)
+	$(PY) -m ccd_server.tools.warehouse_run --config configs/warehouse.toml --out $(OUT)/warehouse
+
+# experiment 2 as statistics: 4 layouts x 20 seeds x 4 modes in simulated time -> out/experiment2 (~8 min)
+experiment2: $(STAMP)
+	$(VENV)/bin/ccd-server experiment2 --out $(OUT)/experiment2
+
+# crosstalk, firing schedule and lossy links (docs/WIRELESS.md) -> out/wireless (~2-4 min)
+wireless: $(STAMP)
+	$(PY) -m ccd_server.tools.wireless_study --out $(OUT)/wireless
 
 test: $(STAMP)
 	.ci/ensure_chromium
