@@ -47,7 +47,9 @@ from pathlib import Path
 
 import numpy as np
 
-from common import Processes, ROOT, free_endpoint, median, percentile, say, spread, table, target, wait_until
+from common import (Processes, ROOT, free_endpoint, median, percentile, say, spread, table, target, wait_until,
+                    wait_warm)
+from wsn_common.polylines import path_clearance, point_ahead
 
 NAME = "bench_e2e"
 CONFIG = ROOT / "configs" / "paper_dynamic.toml"
@@ -75,62 +77,6 @@ P95_TARGET_MS = 60.0      # command -> avoiding plan, at 20 Hz (issue 14)
 P99_TARGET_MS = 80.0
 LATENCY_RE = re.compile(r"robot (\S+): plan (\d+) \((\w+)\).*latency: map change at (-?[\d.]+), pass at ([\d.]+), "
                         r"synced ([\d.]+), planned ([\d.]+), published ([\d.]+)")
-
-
-# ---- geometry helpers ----------------------------------------------------------------------------
-def point_ahead(wps: np.ndarray, p: np.ndarray, ahead: float) -> tuple[np.ndarray | None, float]:
-    """The point ``ahead`` metres along the polyline from the projection of ``p``; and the
-    polyline length left after the projection. (None, left) when it is shorter than ``ahead``."""
-    a, b = wps[:-1], wps[1:]
-    ab = b - a
-    L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
-    t = np.clip(np.sum((p - a) * ab, axis=1) / L2, 0.0, 1.0)
-    k = int(np.argmin(np.sum((a + t[:, None] * ab - p) ** 2, axis=1)))
-    seg_len = np.sqrt(L2)
-    left = (1.0 - t[k]) * seg_len[k] + seg_len[k + 1:].sum()
-    d = ahead + t[k] * seg_len[k]
-    for j in range(k, len(ab)):
-        if d <= seg_len[j]:
-            return a[j] + ab[j] * (d / seg_len[j]), float(left)
-        d -= seg_len[j]
-    return None, float(left)
-
-
-def segment_rect_distance(p0: np.ndarray, p1: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
-    """Euclidean distance between segment p0-p1 and the axis-aligned rectangle [lo, hi]."""
-    d = p1 - p0
-    t0, t1 = 0.0, 1.0  # Liang-Barsky: does the segment enter the rectangle?
-    hit = True
-    for k in range(2):
-        if abs(d[k]) < 1e-15:
-            if p0[k] < lo[k] or p0[k] > hi[k]:
-                hit = False
-                break
-            continue
-        ta, tb = (lo[k] - p0[k]) / d[k], (hi[k] - p0[k]) / d[k]
-        t0, t1 = max(t0, min(ta, tb)), min(t1, max(ta, tb))
-        if t0 > t1:
-            hit = False
-            break
-    if hit:
-        return 0.0
-
-    def pt_rect(q):
-        return float(np.hypot(*np.maximum(np.maximum(lo - q, q - hi), 0.0)))
-
-    def pt_seg(q):
-        L2 = float(d @ d)
-        u = 0.0 if L2 == 0 else min(1.0, max(0.0, float((q - p0) @ d) / L2))
-        return float(np.hypot(*(p0 + u * d - q)))
-
-    corners = [lo, hi, np.array([lo[0], hi[1]]), np.array([hi[0], lo[1]])]
-    return min([pt_rect(p0), pt_rect(p1)] + [pt_seg(c) for c in corners])
-
-
-def path_clearance(wps: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
-    if len(wps) < 2:
-        return float(np.hypot(*np.maximum(np.maximum(lo - wps[0], wps[0] - hi), 0.0))) if len(wps) else 0.0
-    return min(segment_rect_distance(wps[i], wps[i + 1], lo, hi) for i in range(len(wps) - 1))
 
 
 # ---- the observer session ---------------------------------------------------------------------------
@@ -299,10 +245,7 @@ def _start_system(procs: Processes, cfg, config: Path, tmpd: Path, ep: str) -> O
                 tmpd / "nodes.log")
     obs = Observer(cfg, ep)
     try:
-        need = 2 * cfg.aggregation.window_readings * n_sensors
-        st = wait_until(lambda: (lambda s: s if s and s["sensors_alive"] == n_sensors
-                                 and s["readings_applied"] >= need else None)(obs.status()),
-                        WARMUP_TIMEOUT_S, 0.3)
+        st = wait_warm(obs.status, n_sensors, cfg.aggregation.window_readings, WARMUP_TIMEOUT_S)
         if st is None:
             raise RuntimeError(f"the map did not warm up within {WARMUP_TIMEOUT_S} s; logs in {tmpd}")
         if not wait_until(lambda: obs.world_states() >= N_NODES, 20, 0.2):
@@ -353,6 +296,27 @@ def _record(obs: Observer, cfg, oid: str, lo: np.ndarray, hi: np.ndarray, t_cmd:
             "t_plan_recv": t_recv, "plan_id": msg["plan_id"], "plan_stamp": msg["stamp"], "reason": msg["reason"],
             "clearance_m": c, "delay_s": t_recv - t_ev, "delay_from_command_s": t_recv - t_cmd,
             "ccd_side_s": msg["stamp"] - t_ev, **extra}
+
+
+def _one_event(obs: Observer, cfg, oid: str, lo: np.ndarray, hi: np.ndarray, clear_m: float, extra: dict,
+               records: list[dict], timeouts: list[dict], n_events: int, phase: str) -> dict | None:
+    """Put the obstacle ``oid`` in the world, wait for the first plan around it, take it out
+    again; the record (also appended to ``records``), or None (a miss, in ``timeouts``)."""
+    t_cmd = time.time()
+    obs.command("add", oid, {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
+    found = _avoiding_plan(obs, t_cmd, lo, hi, clear_m, EVENT_TIMEOUT_S)
+    obs.command("remove", oid)
+    rec = None if found is None else _record(obs, cfg, oid, lo, hi, t_cmd, found, clear_m, extra)
+    if rec is None:
+        timeouts.append({"id": oid, "events": len(obs.events_of(oid, "added")), "plans": len(obs.plans_since(t_cmd))})
+        say(NAME, f"{oid}: no avoiding plan within {EVENT_TIMEOUT_S} s")
+        return None
+    records.append(rec)
+    if len(records) % 6 == 0 or len(records) == n_events:
+        d = [r["delay_from_command_s"] * 1e3 for r in records]
+        say(NAME, f"{phase}: {len(records)}/{n_events} events: last {d[-1]:.0f} ms from the command, "
+                  f"median so far {median(d):.0f} ms")
+    return rec
 
 
 def _attach_latency(records: list[dict], log_path: Path) -> None:
@@ -413,22 +377,8 @@ def _moving_phase(procs: Processes, tmpd: Path, quick: bool) -> dict:
             lo, hi = p - BOX_M / 2, p + BOX_M / 2
             oid = f"bench{k}"
             k += 1
-            t_cmd = time.time()
-            obs.command("add", oid, {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
-            found = _avoiding_plan(obs, t_cmd, lo, hi, clear_m, EVENT_TIMEOUT_S)
-            obs.command("remove", oid)
-            rec = None if found is None else _record(obs, cfg, oid, lo, hi, t_cmd, found, clear_m,
-                                                     {"robot_xy_at_command": [x, y], "plan_left_m": left})
-            if rec is None:
-                timeouts.append({"id": oid, "events": len(obs.events_of(oid, "added")),
-                                 "plans": len(obs.plans_since(t_cmd))})
-                say(NAME, f"{oid}: no avoiding plan within {EVENT_TIMEOUT_S} s")
-            else:
-                records.append(rec)
-                if len(records) % 6 == 0 or len(records) == n_events:
-                    d = [r["delay_from_command_s"] * 1e3 for r in records]
-                    say(NAME, f"moving: {len(records)}/{n_events} events: last {d[-1]:.0f} ms from the command, "
-                              f"median so far {median(d):.0f} ms")
+            _one_event(obs, cfg, oid, lo, hi, clear_m, {"robot_xy_at_command": [x, y], "plan_left_m": left},
+                       records, timeouts, n_events, "moving")
             time.sleep(RECOVER_S)
         final = obs.status()
     finally:
@@ -490,21 +440,7 @@ def _standing_phase(procs: Processes, tmpd: Path, quick: bool) -> dict:
             lo, hi = rect
             oid = f"wall{k}"
             k += 1
-            t_cmd = time.time()
-            obs.command("add", oid, {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
-            found = _avoiding_plan(obs, t_cmd, lo, hi, clear_m, EVENT_TIMEOUT_S)
-            obs.command("remove", oid)
-            rec = None if found is None else _record(obs, cfg, oid, lo, hi, t_cmd, found, clear_m, {})
-            if rec is None:
-                timeouts.append({"id": oid, "events": len(obs.events_of(oid, "added")),
-                                 "plans": len(obs.plans_since(t_cmd))})
-                say(NAME, f"{oid}: no avoiding plan within {EVENT_TIMEOUT_S} s")
-            else:
-                records.append(rec)
-                if len(records) % 6 == 0 or len(records) == n_events:
-                    d = [r["delay_from_command_s"] * 1e3 for r in records]
-                    say(NAME, f"standing: {len(records)}/{n_events} events: last {d[-1]:.0f} ms from the command, "
-                              f"median so far {median(d):.0f} ms")
+            rec = _one_event(obs, cfg, oid, lo, hi, clear_m, {}, records, timeouts, n_events, "standing")
             # the next event must be a reroute again: wait until the plan runs through the freed place
             t_rm = time.time()
             time.sleep(RECOVER_S / 2)

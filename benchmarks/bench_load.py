@@ -31,9 +31,9 @@ import time
 
 import numpy as np
 
-from bench_e2e import BOX_M, AHEAD_M, EDGE_M, GOALS, ARRIVE_M, START_XY, TAIL_M, ROBOT, Observer, \
-    _seeing_nodes, path_clearance, point_ahead
-from common import Processes, ROOT, free_endpoint, percentile, say, table, target, wait_until
+from bench_e2e import BOX_M, AHEAD_M, EDGE_M, GOALS, ARRIVE_M, START_XY, TAIL_M, ROBOT, Observer, _seeing_nodes
+from common import Processes, ROOT, free_endpoint, percentile, say, table, target, wait_until, wait_warm
+from wsn_common.polylines import path_clearance, point_ahead
 
 NAME = "bench_load"
 CONFIG = ROOT / "configs" / "paper_dynamic.toml"
@@ -167,10 +167,7 @@ def block(cfg, tag: str, rate: str | None, n_events: int, budget_s: float) -> di
         obs = Observer(cfg, ep)
         prober = None
         try:
-            need = 2 * cfg.aggregation.window_readings * n_sensors
-            st = wait_until(lambda: (lambda s: s if s and s["sensors_alive"] == n_sensors
-                                     and s["readings_applied"] >= need else None)(obs.status()),
-                            WARMUP_TIMEOUT_S, 0.3)
+            st = wait_warm(obs.status, n_sensors, cfg.aggregation.window_readings, WARMUP_TIMEOUT_S)
             if st is None:
                 raise RuntimeError(f"{tag}: the map did not warm up within {WARMUP_TIMEOUT_S:g} s; see {ccd_log}")
             procs.start(["robot_client.cli", "run", "--config", str(CONFIG), "--robot-id", ROBOT, "--connect", ep,

@@ -211,6 +211,18 @@ class Processes:
         self.stop()
 
 
+def wait_warm(status: Callable[[], dict | None], n_sensors: int, window_readings: int, timeout_s: float) -> dict | None:
+    """The first ``ccd/status`` (``status()``) with every sensor alive and two windows' worth of
+    readings applied per sensor: a warm map, the start of every measurement; None on timeout."""
+    need = 2 * window_readings * n_sensors
+
+    def warm():
+        s = status()
+        return s if s and s["sensors_alive"] == n_sensors and s["readings_applied"] >= need else None
+
+    return wait_until(warm, timeout_s, 0.3)
+
+
 def wait_until(pred: Callable[[], object], timeout_s: float, interval_s: float = 0.1):
     """Poll ``pred`` until it returns something truthy (returned) or the time is up (None)."""
     deadline = time.monotonic() + timeout_s

@@ -107,8 +107,11 @@ async def test_attack2_a_forged_seq_jump_does_not_clear_an_obstacle_nor_lock_out
     sensors = ccd.node.sensors
     forged = encode_readings(sensors.ids, np.full(64, 4_000_000_000), np.full(64, time.time()),
                              np.full(64, np.nan))
-    for _ in range(3):  # the attack, and a repeat: never consecutive with nothing real between
+    for k in range(3):  # the attack, and a repeat: never consecutive with nothing real between
         ccd.node.put(forged)
+        # taken before the next real batch: queued together, the newer one would supersede it
+        # (ccd.backlog_latest_first) and it would only be counted as dropped, never checked
+        await ccd.fed(st0.readings_received + (2 * k + 1) * 64)
         ccd.feed(1, ECHO_M)
     await ccd.fed(st0.readings_received + 6 * 64)
     st = await ccd.status()

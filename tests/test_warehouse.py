@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ccd_server.tools.warehouse_trips import (DEPOT_XY, DOCK_XY, allowed_raster, home_spots, path_clearance,
-                                              pick_spots, point_ahead, reachable, robot_legs)
+from ccd_server.tools.warehouse_trips import (DEPOT_XY, DOCK_XY, allowed_raster, home_spots, pick_spots,
+                                              reachable, robot_legs)
+from wsn_common.polylines import path_clearance, point_ahead
 from wsn_common.config import load_config
 from wsn_common.geometry import Grid, scenario_sensors
 from wsn_common.gridsearch import xy_to_rc

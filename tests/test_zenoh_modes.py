@@ -406,10 +406,8 @@ def test_two_peers_behind_a_hub_hear_each_other_only_over_a_direct_link(stack, h
         wait_for_sync(lambda: linked_as(a, b) == "peer", timeout_s=5.0, what="a direct a-b link")
         put_when_matched(pub, b"1")
         at_b.wait((K.robot_pose("a"), b"1"))
-    else:
-        put_when_matched(pub, b"1")
-        at_hub.wait((K.robot_pose("a"), b"1"))
-        at_watcher.wait((K.robot_pose("a"), b"1"))
+    else:  # the hub and the watcher both subscribe: matching says only that one is known
+        put_until_heard(pub, b"1", at_hub, at_watcher)
         time.sleep(0.5)
         assert at_b.items() == [] and linked_as(a, b) is None
     at_hub.wait((K.robot_pose("a"), b"1"))

@@ -47,7 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ccd_server.tools.warehouse_trips import DEPOT_XY, DOCK_XY, path_clearance, point_ahead
+from ccd_server.tools.warehouse_trips import DEPOT_XY, DOCK_XY
+from wsn_common.polylines import path_clearance, point_ahead
 from wsn_common.config import CircleShape, ScenarioConfig, load_config
 from wsn_common.errors import ConfigError
 from wsn_common.geometry import Grid, scenario_sensors

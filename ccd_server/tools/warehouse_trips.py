@@ -11,9 +11,7 @@ floor without any process.
   scenario, the timed ones too (a pallet may stand there later).
 - **Legs** (``robot_legs``): each robot cycles pick, pick, dock, pick, pick, depot, ... (seeded
   picks), the way an order picker brings goods to the dock and returns.
-- **A box in a robot's way** (``point_ahead``, ``path_clearance``): the point a given distance
-  ahead on its plan, and how close a plan comes to a box (the avoiding-plan test of
-  ``benchmarks/bench_e2e.py``).
+- A box in a robot's way, and whether a plan avoids it: ``wsn_common.polylines``.
 """
 
 from __future__ import annotations
@@ -128,34 +126,4 @@ def reachable(cfg: ScenarioConfig, radius_m: float, start: XY, goals: Sequence[X
             break
         seen = grown
     return [bool(seen[xy_to_rc(grid, *g)]) for g in goals]
-
-
-def point_ahead(wps: np.ndarray, p: np.ndarray, ahead_m: float) -> tuple[np.ndarray | None, float]:
-    """The point ``ahead_m`` along the polyline ``wps`` from the projection of ``p`` on it, and
-    the length left after the projection; (None, left) when less than ``ahead_m`` is left."""
-    a, b = wps[:-1], wps[1:]
-    ab = b - a
-    seg2 = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
-    t = np.clip(np.sum((p - a) * ab, axis=1) / seg2, 0.0, 1.0)
-    k = int(np.argmin(np.sum((a + t[:, None] * ab - p) ** 2, axis=1)))
-    seg = np.sqrt(seg2)
-    left = float((1.0 - t[k]) * seg[k] + seg[k + 1:].sum())
-    d = ahead_m + t[k] * seg[k]
-    for j in range(k, len(ab)):
-        if d <= seg[j]:
-            return a[j] + ab[j] * (d / seg[j]), left
-        d -= seg[j]
-    return None, left
-
-
-def path_clearance(wps: np.ndarray, lo: np.ndarray, hi: np.ndarray, step_m: float = 0.01) -> float:
-    """Least distance between the polyline ``wps`` and the rectangle ``[lo, hi]`` (0 inside),
-    the polyline sampled every ``step_m``."""
-    pts = [wps[:1]]
-    for p0, p1 in zip(wps[:-1], wps[1:]):
-        n = max(2, int(math.ceil(float(np.hypot(*(p1 - p0))) / step_m)) + 1)
-        pts.append(p0 + (p1 - p0) * np.linspace(0.0, 1.0, n)[:, None])
-    q = np.concatenate(pts)
-    d = np.maximum(np.maximum(lo - q, q - hi), 0.0)
-    return float(np.min(np.hypot(d[:, 0], d[:, 1])))
 
