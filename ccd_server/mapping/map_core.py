@@ -117,12 +117,10 @@ class MapCore:
             log.info("node %s: %d sensors accepted", ann.node_id, len(res.accepted))
         return res
 
-    def on_node_alive(self, node_id: str) -> AnnounceResult | None:
-        """The node's token appeared; the result of its announcement kept aside, if any."""
+    def on_node_alive(self, node_id: str) -> None:
         res = self.registry.node_alive(node_id)
         if res is not None and res.accepted:
             log.info("node %s: %d sensors accepted (announced before its token)", node_id, len(res.accepted))
-        return res
 
     def on_node_dead(self, node_id: str) -> DirtyRegion:
         """Forget a dead node's sensors: their area returns to indeterminate, never stays safe."""
@@ -236,7 +234,7 @@ class MapCore:
         dirty = dirty.union(self.map.apply(ki, kr, kt))
         self._note_drops(ki, kt, fill_before, last_before)
         if self.logodds is not None:  # the same readings; the baseline has no window to hold
-            self.logodds.apply(idx[keep], rng[keep])
+            self.logodds.apply(ki, kr)
         return dirty
 
     def _robot_readings(self, idx: np.ndarray, rng: np.ndarray, stp: np.ndarray,

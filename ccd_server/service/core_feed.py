@@ -68,7 +68,6 @@ class MapCoreFeed(MapFeed):
         self._arrived_readings = 0  # by header, under _arrival_lock
         self._stopped = False
         self._step_scheduled = False
-        self._answered: set[str] = set()  # live nodes whose announcement the core took (not refused)
         self._asking: dict[str, asyncio.Task] = {}  # per live node: asking for its placements
 
     # ---- start-up and shutdown ---------------------------------------------------------------------
@@ -183,16 +182,11 @@ class MapCoreFeed(MapFeed):
             res = self.core.on_announcement(ann, self.keys.last_segment(msg.key))
             if res.refused is not None:
                 self.guard.count_refused("sensors", res.refused)
-            else:
-                self._answered.add(ann.node_id)
         elif isinstance(msg, NodeLiveliness):
             if msg.alive:
-                res = self.core.on_node_alive(msg.node_id)
-                if res is not None and res.refused is None:
-                    self._answered.add(msg.node_id)  # it announced before its token: taken now
+                self.core.on_node_alive(msg.node_id)
                 self._start_asking(msg.node_id)
             else:
-                self._answered.discard(msg.node_id)
                 self._changed(self.core.on_node_dead(msg.node_id), urgent=True)
         else:
             log.error("no handler for control message %r", msg)
@@ -203,8 +197,10 @@ class MapCoreFeed(MapFeed):
             self._asking[node_id] = asyncio.ensure_future(self._ask_until_answered(node_id))
 
     def _waiting_for(self, node_id: str) -> bool:
-        """The node is alive and the core has taken none of its announcements yet."""
-        return node_id in self.core.registry.alive_nodes and node_id not in self._answered
+        """The node is alive and the core holds none of its sensors yet (none of its
+        announcements was taken)."""
+        registry = self.core.registry
+        return node_id in registry.alive_nodes and registry.hosted_by(node_id).size == 0
 
     async def _ask_until_answered(self, node_id: str) -> None:
         """Ask a node that appeared for its placements, and again while it is alive and none

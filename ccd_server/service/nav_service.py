@@ -286,8 +286,7 @@ class NavService:
             t_pass = time.time()
             dirty_t = self._dirty_t
             self._sync_map()
-            t_synced = time.time()
-            now = time.time()
+            now = t_synced = time.time()
             gone = self.nav.expire(now)
             if gone:
                 log.warning("robots %s went silent for %.1f s: they leave the plans", gone,
