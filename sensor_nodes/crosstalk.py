@@ -198,11 +198,6 @@ class Crosstalk:
         self._range_m = self._direct_m.copy()  # before any reflector is known
         self.heard = 0  # crosstalk echoes that came first (the reading was changed), all rounds
 
-    @property
-    def n_links(self) -> int:
-        """Directed (receiver hosted here, emitter) overlapping pairs."""
-        return int(self._pair.size)
-
     def set_reflectors(self, occupied: np.ndarray) -> None:
         """The world changed: ``occupied`` is the new ground-truth raster (see ``reflect_m``)."""
         reflect = self.overlaps.reflect_m(occupied)[self._pair]

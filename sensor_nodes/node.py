@@ -188,10 +188,6 @@ class DelayedSender:
             self._line.push(due_s, (pub, payload))
             self._cv.notify()
 
-    def pending(self) -> int:
-        with self._cv:
-            return len(self._line)
-
     def _run(self) -> None:
         while True:
             with self._cv:
