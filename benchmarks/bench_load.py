@@ -31,9 +31,10 @@ import time
 
 import numpy as np
 
-from bench_e2e import BOX_M, AHEAD_M, EDGE_M, GOALS, ARRIVE_M, START_XY, TAIL_M, ROBOT, Observer, _seeing_nodes
+from bench_e2e import (BOX_M, AHEAD_M, EDGE_M, GOALS, ARRIVE_M, START_XY, TAIL_M, ROBOT, Observer, _avoiding_plan,
+                       _seeing_nodes)
 from common import Processes, ROOT, free_endpoint, percentile, say, table, target, wait_until, wait_warm
-from wsn_common.polylines import path_clearance, point_ahead
+from wsn_common.polylines import point_ahead
 
 NAME = "bench_load"
 CONFIG = ROOT / "configs" / "paper_dynamic.toml"
@@ -127,14 +128,7 @@ def reroutes(cfg, obs: Observer, n_events: int, budget_s: float, tag: str) -> tu
         seeing = _seeing_nodes(cfg, lo, hi)
         t_cmd = time.time()
         obs.command("add", oid, {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
-        found = None
-        while found is None and time.time() < t_cmd + EVENT_TIMEOUT_S:
-            for t_recv, msg in obs.plans_since(t_cmd):
-                w = np.asarray(msg["waypoints"], dtype=float).reshape(-1, 2)
-                if len(w) >= 2 and path_clearance(w, lo, hi) >= clear_m:
-                    found = (t_recv, msg)
-                    break
-            time.sleep(0.005)
+        found = _avoiding_plan(obs, t_cmd, lo, hi, clear_m, EVENT_TIMEOUT_S)
         evs = obs.events_of(oid, "added")
         obs.command("remove", oid)
         if found is None or not evs:
@@ -143,7 +137,7 @@ def reroutes(cfg, obs: Observer, n_events: int, budget_s: float, tag: str) -> tu
         else:
             by_node = {e["node_id"]: e["stamp"] for e in evs}
             t_ev = min([by_node[n] for n in seeing if n in by_node] or list(by_node.values()))
-            t_recv, msg = found
+            t_recv, msg, _clearance = found
             plans = [[round(t - t_ev, 4), m["reason"]] for t, m in obs.plans_since(t_cmd) if t <= t_recv]
             records.append({"id": oid, "box": [lo.tolist(), hi.tolist()], "t_cmd": t_cmd, "t_event": t_ev,
                             "t_plan_recv": t_recv, "plan_stamp": msg["stamp"], "reason": msg["reason"],
