@@ -81,9 +81,11 @@ LATENCY_RE = re.compile(r"robot (\S+): plan (\d+) \((\w+)\).*latency: map change
 
 # ---- the observer session ---------------------------------------------------------------------------
 class Observer:
-    """This process's Zenoh peer: plans, poses and world events of the run, with receipt times."""
+    """This process's Zenoh peer: plans, poses and world events of the run, with receipt times;
+    ``readings``: the reading batches too (their receipt times; a reading subscriber is one
+    more receiver the nodes' blocking publications wait for, which a flood must not meet)."""
 
-    def __init__(self, cfg, endpoint: str) -> None:
+    def __init__(self, cfg, endpoint: str, readings: bool = True) -> None:
         from wsn_common.io.zenoh_bus import Bus
         from wsn_common.protocol import Keys
 
@@ -97,7 +99,8 @@ class Observer:
         self.bus.subscribe(self.keys.robot_path(ROBOT), self._on_path)
         self.bus.subscribe(self.keys.robot_pose(ROBOT), self._on_pose)
         self.bus.subscribe(self.keys.world_events_all, self._on_event)
-        self.bus.subscribe(self.keys.readings_all, self._on_readings)
+        if readings:
+            self.bus.subscribe(self.keys.readings_all, self._on_readings)
 
     def _on_path(self, key: str, payload: bytes) -> None:
         now = time.time()

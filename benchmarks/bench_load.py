@@ -31,8 +31,8 @@ import time
 
 import numpy as np
 
-from bench_e2e import (BOX_M, AHEAD_M, EDGE_M, GOALS, ARRIVE_M, START_XY, TAIL_M, ROBOT, Observer, _avoiding_plan,
-                       _seeing_nodes)
+from bench_e2e import (BOX_M, AHEAD_M, EDGE_M, GOALS, ARRIVE_M, START_XY, TAIL_M, ROBOT, Observer, _attach_latency,
+                       _avoiding_plan, _seeing_nodes)
 from common import Processes, ROOT, free_endpoint, percentile, say, table, target, wait_until, wait_warm
 from wsn_common.polylines import point_ahead
 
@@ -140,7 +140,7 @@ def reroutes(cfg, obs: Observer, n_events: int, budget_s: float, tag: str) -> tu
             t_recv, msg, _clearance = found
             plans = [[round(t - t_ev, 4), m["reason"]] for t, m in obs.plans_since(t_cmd) if t <= t_recv]
             records.append({"id": oid, "box": [lo.tolist(), hi.tolist()], "t_cmd": t_cmd, "t_event": t_ev,
-                            "t_plan_recv": t_recv, "plan_stamp": msg["stamp"], "reason": msg["reason"],
+                            "t_plan_recv": t_recv, "plan_id": msg["plan_id"], "plan_stamp": msg["stamp"], "reason": msg["reason"],
                             "delay_s": t_recv - t_ev, "plans_until_avoiding": plans})
         time.sleep(RECOVER_S)
     return records, timeouts
@@ -158,7 +158,7 @@ def block(cfg, tag: str, rate: str | None, n_events: int, budget_s: float) -> di
         nodes = ["sensor_nodes.cli", "run", "--config", str(CONFIG), "--nodes", str(N_NODES), "--connect", ep]
         procs.start(nodes + (["--rate", rate] if rate is not None else []), OUT / f"{tag}_nodes.log",
                     cpus=OTHER_CPUS)
-        obs = Observer(cfg, ep)
+        obs = Observer(cfg, ep, readings=False)  # a Python subscriber to the flood would throttle the nodes
         prober = None
         try:
             st = wait_warm(obs.status, n_sensors, cfg.aggregation.window_readings, WARMUP_TIMEOUT_S)
@@ -180,6 +180,7 @@ def block(cfg, tag: str, rate: str | None, n_events: int, budget_s: float) -> di
                 seconds * n_sensors) if first and final else float("nan")
             # before the processes stop (their stop makes the CCD log every node as gone)
             gone = ccd_log.read_text(errors="replace").count(" is gone")
+            _attach_latency(records, ccd_log)
         finally:
             if prober is not None:
                 prober.close()
@@ -208,6 +209,38 @@ def _row(label: str, blocks: list[dict]) -> list:
             min((b["nodes_alive_min"] for b in blocks if b["nodes_alive_min"] is not None), default=None),
             len(d), percentile(d, 50), percentile(d, 95), percentile(ccd, 50), sum(b["reroute_timeouts"] for b in blocks),
             float(np.mean([b["applied_hz_per_sensor"] for b in blocks])), applied, dropped]
+
+
+STAGES = [  # (label, start, end) over an event's timeline: the event stamp, the CCD's latency record, receipt
+    ("event -> the map change reaches the navigation (readings, ingest, notify)", "event", "map_change"),
+    ("map change -> the navigation pass starts", "map_change", "pass"),
+    ("pass -> cost field synced", "pass", "synced"),
+    ("replanning", "synced", "planned"),
+    ("publishing", "planned", "published"),
+    ("published -> received", "published", "recv"),
+    ("total: event -> avoiding plan received", "event", "recv"),
+]
+
+
+def _stage_table(by: dict[str, list[dict]]) -> dict:
+    """Median and p95 of each stage per condition, from the CCD's latency record of each avoiding plan
+    (``bench_e2e._attach_latency``): where a flood's extra time goes."""
+    lines = {c: [{"event": r["t_event"], **r["ccd_latency"], "recv": r["t_plan_recv"]}
+                 for b in bs for r in b["records"] if r.get("ccd_latency") and r["ccd_latency"]["map_change"] >= r["t_event"]]
+             for c, bs in by.items()}
+    rows = []
+    for label, a, b in STAGES:
+        row = [label]
+        for c in RATES:
+            xs = [(tl[b] - tl[a]) * 1e3 for tl in lines[c]]
+            row += [percentile(xs, 50), percentile(xs, 95)]
+        rows.append(row)
+    headers = ["stage"] + [f"{c} {q} ms" for c in RATES for q in ("median", "p95")]
+    return table("Where the time goes, event -> avoiding plan, idle vs flood", headers, rows,
+                 [f"events with a complete record: {', '.join(f'{c} {len(v)}' for c, v in lines.items())}; the map "
+                  "change is the first one the pass that published the avoiding plan synced (an earlier one when "
+                  "the event's readings joined a change already waiting: then its stage is short or left out)",
+                  "one clock: the node's world-event stamp, the CCD's nav_service latency log line, this client"])
 
 
 def run(quick: bool) -> dict:
@@ -254,7 +287,7 @@ def run(quick: bool) -> dict:
              f"(the nodes' own rate is {cfg.nodes.rate_hz:g} Hz: below it, a flood leaves each sensor's window "
              "fewer readings than idle does); readings applied / dropped: the sum of the blocks' final ccd/status"]
     tables = [table("ccd/status, liveness and rerouting, idle vs a reading flood (--rate 0), alternating blocks",
-                    headers, rows, notes)]
+                    headers, rows, notes), _stage_table(by)]
     OUT.mkdir(parents=True, exist_ok=True)
     (OUT / "events.json").write_text(json.dumps({b["tag"]: b["records"] for b in done}, indent=1))
     return {"name": NAME, "title": "Load (status, liveness, rerouting under a reading flood)", "tables": tables,

@@ -248,7 +248,13 @@ class PlannerConfig(_Model):
     safe_threshold: float = Field(0.5, gt=0, lt=1, description="S below this is not traversable")
     risk_weight: float = Field(2.0, ge=0, description="w in step cost = length * (1 + w*U)")
     cost_step: float = Field(0.05, gt=0, le=1, description="U is quantised to this step")
-    replan_min_interval_s: float = Field(0.05, ge=0, description="bounded replanning rate")
+    replan_min_interval_s: float = Field(
+        0.05, ge=0, description="a robot whose costs changed off its plan replans at most this often (an "
+                                "obstacle on the plan is replanned around at once)")
+    max_bounded_replans_per_pass: int = Field(
+        4, ge=1, description="robots replanned at the rate bound in one navigation pass, longest waiting "
+                             "first; the others wait for the next pass (new goals and obstacles on a plan "
+                             "never wait): 20 robots due in the same pass held it for 60 ms")
     corridor_m: float = Field(0.1, ge=0, description="map changes this close to the path replan")
     own_body_margin_m: float = Field(
         0.05, ge=0, description="map points within robot radius + this of the robot are its own body"

@@ -173,6 +173,11 @@ class CostField:
         self._filled = False
         self._disc_boxes: list[DirtyRegion] = []
         self._cleared_box = DirtyRegion.none()
+        # the overlays' last arguments: a robot standing still re-sends the same pose 20 times a
+        # second, and each overlay it would redo costs a window diff (no change: nothing to do)
+        self._discs_key: tuple | None = None
+        self._cleared_key: tuple | None = None
+        self._body_key: tuple | None = None
 
     # ---- read-only views ----------------------------------------------------------------------
     @property
@@ -253,6 +258,37 @@ class CostField:
             return np.empty(0, dtype=np.int64)
         return self._refresh_window(s, u, window)
 
+    def follow(self, layer_base: np.ndarray, layer_weight: np.ndarray, changed: np.ndarray,
+               s: np.ndarray, region: DirtyRegion) -> np.ndarray:
+        """Take a shared map layer's change (``footprint_layer.FootprintLayer`` of this radius)
+        for the map change ``region``: ``changed`` are the flat indices whose footprint flag or
+        weight changed in the layer, and its ``base`` and ``weight`` are copied at them. Where
+        the change reaches this robot's own body the footprint test is redone on ``s`` (the
+        layer knows no body: beside it a flag of the robot's can change while the layer's does
+        not). Returns the flat indices whose effective lethal flag or weight may have changed (a
+        superset: the planner re-reads them). The field must have been filled (``update``) from
+        the S the layer had before."""
+        changed = np.asarray(changed, dtype=np.int64).reshape(-1)
+        if not self._filled:
+            raise PlanningError("follow() needs a field filled by update() first")
+        base, weight, lethal = self._base.reshape(-1), self._weight.reshape(-1), self._lethal.reshape(-1)
+        nb = np.asarray(layer_base).reshape(-1)[changed]
+        nw = np.asarray(layer_weight).reshape(-1)[changed]
+        base[changed] = nb
+        moved = nw != weight[changed]
+        weight[changed] = nw
+        eff = (nb | self._others.reshape(-1)[changed]) & ~self._cleared.reshape(-1)[changed]
+        moved |= eff != lethal[changed]
+        lethal[changed] = eff
+        out = changed[moved]
+        if not self._body_box.is_empty and not region.is_empty:
+            win = self._body_box.expanded(self.margin, self.shape)
+            reach = region.expanded(self.margin, self.shape)
+            if not DirtyRegion(max(win.row0, reach.row0), min(win.row1, reach.row1),
+                               max(win.col0, reach.col0), min(win.col1, reach.col1)).is_empty:
+                out = np.union1d(out, self._refresh_window(np.asarray(s), None, win))
+        return out
+
     # ---- overlays -----------------------------------------------------------------------------
     def _disc_points(self, center_rc: Sequence[float] | np.ndarray, radius_m: float
                      ) -> tuple[DirtyRegion, np.ndarray]:
@@ -284,6 +320,10 @@ class CostField:
         radii = np.asarray(radii_m, dtype=float).reshape(-1)
         if len(radii) != len(centers):
             raise PlanningError("centers_rc and radii_m must have the same length")
+        key = (centers.tobytes(), radii.tobytes())
+        if key == self._discs_key:
+            return np.empty(0, dtype=np.int64)
+        self._discs_key = key
         dirty = list(self._disc_boxes)
         for box in dirty:
             self._others[box.slices] = False
@@ -312,6 +352,10 @@ class CostField:
         np.ndarray
             Flat indices that changed, shape (k,), int64.
         """
+        key = None if center_rc is None else (float(center_rc[0]), float(center_rc[1]), radius_m)
+        if key == self._cleared_key and center_rc is not None:
+            return np.empty(0, dtype=np.int64)
+        self._cleared_key = key
         dirty = [self._cleared_box]
         self._cleared[self._cleared_box.slices] = False
         self._cleared_box = DirtyRegion.none()
@@ -347,6 +391,10 @@ class CostField:
 
         Returns the flat indices whose effective lethal flag changed, shape (k,), int64.
         """
+        key = None if center_rc is None else (float(center_rc[0]), float(center_rc[1]), float(radius_m))
+        if key == self._body_key and center_rc is not None and self._filled:
+            return np.empty(0, dtype=np.int64)  # the map's changes around the body come by update/follow
+        self._body_key = key
         old = self._body_box
         self._body[old.slices] = False
         self._body_box = DirtyRegion.none()
@@ -388,7 +436,13 @@ class CostField:
         return ((i + window.row0) * self.shape[1] + (j + window.col0)).astype(np.int64)
 
     def _refresh_boxes(self, boxes: list[DirtyRegion]) -> np.ndarray:
-        parts = [self._refresh(b) for b in boxes if not b.is_empty]
+        boxes = [b for b in boxes if not b.is_empty]
+        if len(boxes) == 2:  # a disc that moved: its old and new boxes mostly overlap
+            u = boxes[0].union(boxes[1])
+            area = sum((b.row1 - b.row0) * (b.col1 - b.col0) for b in boxes)
+            if (u.row1 - u.row0) * (u.col1 - u.col0) <= 2 * area:
+                return self._refresh(u)  # one window, sorted and unique already
+        parts = [self._refresh(b) for b in boxes]
         if not parts:
             return np.empty(0, dtype=np.int64)
         return np.unique(np.concatenate(parts))

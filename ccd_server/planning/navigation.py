@@ -9,8 +9,11 @@ service feeds ``Navigator`` three kinds of input and asks it what to publish:
 - ``set_pose``: moves the robot's start, its cleared disc and the other robots' lethal discs.
 - ``set_goal``: a new planner.
 
-``due(now)`` replans (a cheap D* Lite repair) the robots whose costs changed, at most once per
-``replan_min_interval_s`` unless the change touched the current path's corridor, and returns
+``due(now)`` replans (a cheap D* Lite repair) the robots whose costs changed: at once for a new
+goal or when what is left of the plan now crosses a lethal point after a change on its corridor;
+otherwise at most once per ``replan_min_interval_s`` and at most
+``max_bounded_replans_per_pass`` robots a pass, the longest waiting first (the robot's own
+footprint moving is no reason at all while it has a plan). It returns
 a ``PathMsg`` only when the robot should change course:
 what is left of the current plan crosses a lethal point now, or the repaired path is cheaper
 than it by more than ``cfg.planner.cheaper_fraction`` (``map_changed`` when the change touched
@@ -38,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ccd_server.planning.costmap import CostField, raster_position
+from ccd_server.planning.footprint_layer import FootprintLayer
 from ccd_server.planning.traffic import HOLD, PLAN, YIELD, Traffic, remaining_polyline
 from wsn_common.config import ScenarioConfig
 from wsn_common.discs import dilate_disc, disc_offsets
@@ -51,6 +55,32 @@ from wsn_common.regions import DirtyRegion
 NO_PATH_COST = -1.0  # the cost field of a no_path message (JSON has no infinity)
 
 
+@dataclass(frozen=True)
+class Corridor:
+    """The raster points within ``reach_pts`` of a plan's raster path, held as a mask over the
+    path's bounding box (grown by the reach): a full-raster dilation per new plan cost 6 ms on
+    a 500 x 500 warehouse raster, and 20 robots make dozens of plans a second."""
+
+    box: DirtyRegion
+    mask: np.ndarray  # bool, the box's shape
+
+    @classmethod
+    def around(cls, path_rc: np.ndarray, reach_pts: float, shape: tuple[int, int]) -> "Corridor":
+        m = int(np.ceil(reach_pts)) + 1
+        box = DirtyRegion(int(path_rc[:, 0].min()) - m, int(path_rc[:, 0].max()) + m + 1,
+                          int(path_rc[:, 1].min()) - m, int(path_rc[:, 1].max()) + m + 1).expanded(0, shape)
+        mask = np.zeros((box.row1 - box.row0, box.col1 - box.col0), dtype=bool)
+        mask[path_rc[:, 0] - box.row0, path_rc[:, 1] - box.col0] = True
+        return cls(box, dilate_disc(mask, reach_pts))
+
+    def touches(self, flat: np.ndarray, cols: int) -> bool:
+        """Whether any of these flat raster indices lies in the corridor."""
+        r, c = np.divmod(np.asarray(flat, dtype=np.int64), cols)
+        b = self.box
+        inside = (r >= b.row0) & (r < b.row1) & (c >= b.col0) & (c < b.col1)
+        return bool(inside.any() and self.mask[r[inside] - b.row0, c[inside] - b.col0].any())
+
+
 @dataclass
 class RobotTrack:
     robot_id: str
@@ -61,7 +91,7 @@ class RobotTrack:
     planner: IncrementalPlanner | None = None
     plan: Plan | NoPath | None = None
     plan_path: np.ndarray | None = None  # raster path of the plan last published
-    corridor: np.ndarray | None = None   # bool raster: points near that path
+    corridor: "Corridor | None" = None   # the points near that path
     plan_id: int = 0
     dirty: bool = False
     touched_corridor: bool = False
@@ -101,6 +131,7 @@ class Navigator:
         self.corridor_pts = cfg.planner.corridor_m / grid.resolution_m
         self.no_path_rechecks = 0  # periodic fresh searches of no_path robots (_reexamine_no_path)
         self.traffic = Traffic(cfg, grid)
+        self._layers: dict[float, FootprintLayer] = {}  # the map's part of the cost fields, by robot radius
 
     # ---- inputs ---------------------------------------------------------------------------------
     def track(self, robot_id: str) -> RobotTrack:
@@ -339,11 +370,15 @@ class Navigator:
                                              [radius + pad for _, radius in others]))
 
     def _feed(self, tr: RobotTrack, changed: np.ndarray, *, near_path_matters: bool = True) -> None:
+        """Hand changed costs to the robot's search. Its own footprint moving (``near_path_matters``
+        False) marks it for a replan only while it has no plan: a plan is not worse because the
+        robot drove along it, and 20 robots replanning on every pose cost the CCD a core."""
         if changed.size == 0 or tr.planner is None or tr.cost is None:
             return
         tr.planner.update(changed, tr.cost.weight, tr.cost.lethal)
-        tr.dirty = True
-        if near_path_matters and tr.corridor is not None and tr.corridor.reshape(-1)[changed].any():
+        if near_path_matters or not isinstance(tr.plan, Plan):
+            tr.dirty = True
+        if near_path_matters and tr.corridor is not None and tr.corridor.touches(changed, self.grid.shape[1]):
             tr.touched_corridor = True
 
     def map_changed(self, region: DirtyRegion, S_region: np.ndarray, U_region: np.ndarray) -> None:
@@ -365,9 +400,26 @@ class Navigator:
         self.U[sl] = U_region
         region = DirtyRegion(region.row0 + int(rows[0]), region.row0 + int(rows[-1]) + 1,
                              region.col0 + int(cols[0]), region.col0 + int(cols[-1]) + 1)
+        # the map's part of the cost fields once per robot radius (footprint_layer), then each
+        # robot's own field takes the points that changed there
+        fields: dict[float, list[tuple[RobotTrack, CostField]]] = {}
         for tr in self.robots.values():
             if tr.cost is not None:
-                self._feed(tr, tr.cost.update(self.S, self.U, region))
+                fields.setdefault(tr.cost.robot_radius_m, []).append((tr, tr.cost))
+        for radius in [r for r in self._layers if r not in fields]:
+            del self._layers[radius]  # no robot of that size left
+        for radius, tracks in fields.items():
+            layer = self._layers.get(radius)
+            if layer is None:  # new: filled from the map as it is now; its robots update on their own this once
+                layer = self._layers[radius] = FootprintLayer(self.grid.shape, self.grid.resolution_m,
+                                                              self.cfg.planner, radius)
+                layer.update(self.S, self.U, None)
+                for tr, cost in tracks:
+                    self._feed(tr, cost.update(self.S, self.U, region))
+                continue
+            changed = layer.update(self.S, self.U, region)
+            for tr, cost in tracks:
+                self._feed(tr, cost.follow(layer.base, layer.weight, changed, self.S, region))
 
     def robot_discs(self) -> np.ndarray:
         """(m, 3) ``(x, y, radius)`` of every robot with a known pose (for the echo filter)."""
@@ -441,16 +493,27 @@ class Navigator:
         pc = self.cfg.planner
         refresh_s = self.cfg.robot.stale_plan_s / 3.0
         fresh: dict[str, PathMsg] = {}
+        bounded: list[RobotTrack] = []
         for tr in self.robots.values():
             self._expire_avoid(tr, now)
             self._reexamine_no_path(tr, now)
+            if tr.planner is None or tr.pose is None or not tr.dirty:
+                continue
             # the rate bound waits for nothing on the current path: an obstacle on it is
-            # replanned around in the pass that brought it
-            if (tr.planner is not None and tr.pose is not None and tr.dirty
-                    and (now - tr.last_plan_t >= pc.replan_min_interval_s or tr.touched_corridor)):
+            # replanned around in the pass that brought it, and so is a new goal
+            if tr.new_goal or self._path_hit(tr):
                 msg = self._replan(tr, now, map_version)
                 if msg is not None:
                     fresh[tr.robot_id] = msg
+            elif now - tr.last_plan_t >= pc.replan_min_interval_s:
+                bounded.append(tr)
+        bounded.sort(key=lambda t: t.last_plan_t)  # the longest waiting first; the rest next pass
+        # a pass that reroutes around an obstacle publishes that first: the bounded ones wait a pass
+        for tr in [] if fresh else bounded[:pc.max_bounded_replans_per_pass]:
+            msg = self._replan(tr, now, map_version)
+            if msg is not None:
+                fresh[tr.robot_id] = msg
+        for tr in self.robots.values():
             self._check_arrival(tr)
         if self.cfg.fleet.enabled:
             fresh = self.traffic.dispatch(self, fresh, now, map_version)
@@ -463,6 +526,18 @@ class Navigator:
                 tr.last_sent_t = now
                 out.append((tr.robot_id, m))
         return out
+
+    def _path_hit(self, tr: RobotTrack) -> bool:
+        """A change touched the corridor of the robot's plan and what is left of the plan now
+        crosses a lethal point (an obstacle on it): replan at once, not at the rate bound. A
+        change beside the plan (the darkness a moving robot leaves behind it, a shelf's echo)
+        can only make another path cheaper, which the next bounded replan finds."""
+        if not tr.touched_corridor:
+            return False
+        if tr.plan_path is None or tr.cost is None or tr.pose is None:
+            return True
+        rest = _remaining(tr.plan_path, xy_to_rc(self.grid, tr.pose.x, tr.pose.y))
+        return bool(tr.cost.lethal[rest[:, 0], rest[:, 1]].any())
 
     def _reexamine_no_path(self, tr: RobotTrack, now: float) -> None:
         """``no_path`` is never sticky: besides every change of its costs (which marks it
@@ -517,9 +592,8 @@ class Navigator:
         self._set_phase(tr, RobotPhase.NO_PATH if isinstance(new, NoPath) else RobotPhase.MOVING)
         if isinstance(new, Plan):
             tr.plan_path = new.path_rc
-            mask = np.zeros(self.grid.shape, dtype=bool)
-            mask[new.path_rc[:, 0], new.path_rc[:, 1]] = True
-            tr.corridor = dilate_disc(mask, self.corridor_pts + tr.radius_m / self.grid.resolution_m)
+            tr.corridor = Corridor.around(new.path_rc, self.corridor_pts + tr.radius_m / self.grid.resolution_m,
+                                          self.grid.shape)
         else:
             tr.plan_path = None
             tr.corridor = None

@@ -112,8 +112,8 @@ class MapCoreFeed(MapFeed):
         """What the navigation plans on (``planner.map.kind``): the fuzzy sets, or a baseline's S and U."""
         return self.planning.sets(region)
 
-    def _changed(self, dirty: DirtyRegion, *, urgent: bool = False) -> None:
-        super()._changed(self.planning.widen(dirty), urgent=urgent)  # binary: whole cells
+    def _changed(self, dirty: DirtyRegion, *, urgent: bool = False, step_follows: bool = False) -> None:
+        super()._changed(self.planning.widen(dirty), urgent=urgent, step_follows=step_follows)  # binary: whole cells
 
     def set_robot_discs(self, discs: np.ndarray) -> None:
         self.core.set_robot_discs(discs)
@@ -146,24 +146,34 @@ class MapCoreFeed(MapFeed):
 
     def accept_burst(self, batches: list[Batch]) -> None:
         """On the loop: a burst of ``(node_id, payload)`` batches as drained from the transport.
-        It joins the backlog (shedding the oldest under overload) and one step is applied now
-        unless steps are already scheduled."""
+        It joins the backlog (shedding the oldest under overload) and a step is scheduled
+        unless one is. Scheduled, not applied here: this drain may run just ahead of a
+        navigation pass the previous step woke, and a step applied now would hold that pass
+        for its whole length."""
         self.backlog.push(batches, time.monotonic())
         if not self._step_scheduled:
-            self._apply_step()
+            self._step_scheduled = True
+            self._loop.call_soon(self._apply_step)
 
     def _apply_step(self) -> None:
         """Shed what waited too long, apply one step of about ``ccd.max_step_s``, then yield to
         the loop (queries, expiry, navigation) and continue, so a backlog never stalls it."""
+        if self._listeners_owed():  # e.g. expiry's change, whose timer fires behind this step
+            self._notify_listeners()  # the pass it wakes runs first, then this step
+            self._step_scheduled = True
+            self._loop.call_soon(self._apply_step)
+            return
         self._step_scheduled = False
         t0 = time.monotonic()
         self.backlog.shed_older_than(t0)
         dirty = self.backlog.step(self.steps.size)
         self.steps.observe(self.backlog.last_step_readings, time.monotonic() - t0)
-        if self.backlog.pending_batches:
+        more = bool(self.backlog.pending_batches)
+        # listeners first: a navigation pass woken here runs before the next step, not after it
+        self._changed(dirty, urgent=not more, step_follows=more)  # nothing queued behind: no reason to wait
+        if more:
             self._step_scheduled = True
             self._loop.call_soon(self._apply_step)
-        self._changed(dirty, urgent=not self._step_scheduled)  # nothing queued behind: no reason to wait
 
     # ---- control messages (on the loop) ------------------------------------------------------------
     def _on_control(self, items: list) -> None:

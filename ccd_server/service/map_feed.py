@@ -121,30 +121,40 @@ class MapFeed:
         self._update_pub = None
         self._status_snapshot: bytes | None = None  # replaced whole (one reference): thread-safe to read
 
-    def _changed(self, dirty: DirtyRegion, *, urgent: bool = False) -> None:
+    def _changed(self, dirty: DirtyRegion, *, urgent: bool = False, step_follows: bool = False) -> None:
         """On the loop: the map changed in ``dirty``; remember it for the next update and tell
         the listeners, at most every ``ccd.map_notify_interval_s`` (the changes in between are
         joined): under a flood the map changes after every short step, and each change costs
         the navigation a costmap update and a replan. ``urgent`` tells them at once: evidence lost (a dead
         node or tile worker: what no live sensor sees must never stay safe), or a step with
-        nothing queued behind it (nothing to join it with; waiting would only delay a reroute)."""
-        if dirty.is_empty:
+        nothing queued behind it (nothing to join it with; waiting would only delay a reroute).
+        ``step_follows``: another step of readings is scheduled and will call this again, so no
+        timer is set; the first step to end after the interval tells the listeners, before the
+        next step starts (a timer would fire behind that step and hold the pass for its length)."""
+        if not dirty.is_empty:
+            self._pending_update = self._pending_update.union(dirty)
+            self._pending_listen = self._pending_listen.union(dirty)
+        if self._pending_listen.is_empty:
             return
-        self._pending_update = self._pending_update.union(dirty)
-        self._pending_listen = self._pending_listen.union(dirty)
         wait = self._listen_at + self.cfg.ccd.map_notify_interval_s - time.monotonic()
         if urgent or wait <= 0 or self._loop is None:
             self._notify_listeners()
-        elif not self._listen_scheduled:
+        elif not self._listen_scheduled and not step_follows:
             self._listen_scheduled = True
             self._loop.call_later(wait, self._notify_listeners)
+
+    def _listeners_owed(self) -> bool:
+        """A change is waiting for the listeners and ``ccd.map_notify_interval_s`` has passed
+        (a timer for it is due, or overdue behind a step of readings)."""
+        return (not self._pending_listen.is_empty
+                and time.monotonic() >= self._listen_at + self.cfg.ccd.map_notify_interval_s)
 
     def _notify_listeners(self) -> None:
         self._listen_scheduled = False
         region, self._pending_listen = self._pending_listen, DirtyRegion.none()
-        self._listen_at = time.monotonic()
-        if region.is_empty:
+        if region.is_empty:  # told already (a step after the interval): the bound starts then
             return
+        self._listen_at = time.monotonic()
         for fn in self.map_listeners:
             fn(region)
 

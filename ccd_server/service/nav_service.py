@@ -103,7 +103,8 @@ class NavService:
         self._last_fleet_t = -1e18
         self._tokens: set[str] = set()  # robots whose liveliness token is up
         self._discs_changed = False
-        self._wake = asyncio.Event()  # set by a map change: run a pass now
+        self._woken = False  # a map change came since the last pass (_on_map)
+        self._wake_fut: asyncio.Future | None = None  # what _wait_for_work awaits, when it does
         self._dirty_t: float | None = None  # time.time() of the first change not yet synced
 
     async def start(self) -> None:
@@ -137,12 +138,17 @@ class NavService:
         if self._dirty_t is None:
             self._dirty_t = time.time()
         self._dirty = self._dirty.union(dirty)
-        self._wake.set()
+        self._woken = True
+        if self._wake_fut is not None and not self._wake_fut.done():
+            self._wake_fut.set_result(None)
 
     def _on_messages(self, items: list) -> None:
         self._discs_changed = False
         now = time.time()
-        for msg in items:
+        superseded = self._superseded_poses(items, now)
+        for i, msg in enumerate(items):
+            if i in superseded:
+                continue
             kind = msg.kind  # the key class it is counted under
             try:
                 rid = self.keys.robot_of(msg.key)
@@ -165,6 +171,35 @@ class NavService:
                 log.warning("ignored a %s on %s: %s", type(msg).__name__, msg.key, err)
         if self._discs_changed:
             self.maps.set_robot_discs(self.nav.robot_discs())
+
+    def _superseded_poses(self, items: list, now: float) -> set[int]:
+        """Indices of the poses in this burst that a later pose of the same robot, one that will
+        be taken, supersedes: each pose costs the navigation its robot's overlays and a search
+        update, a busy loop drains two to four poses of each of 20 robots at once, and only the
+        newest says where the robot is. A pose that will be refused is never skipped (it is
+        counted as refused), nor is one whose later poses are all refused."""
+        keys = [m.key for m in items if isinstance(m, PoseArrived)]
+        if len(set(keys)) == len(keys):
+            return set()
+        newest_taken: set[str] = set()
+        out: set[int] = set()
+        for i in range(len(items) - 1, -1, -1):
+            msg = items[i]
+            if isinstance(msg, PoseArrived) and self._pose_taken(msg, now):
+                if msg.key in newest_taken:
+                    out.add(i)
+                else:
+                    newest_taken.add(msg.key)
+        return out
+
+    def _pose_taken(self, msg: PoseArrived, now: float) -> bool:
+        """Whether ``_on_messages`` would take this pose (a valid robot key and pose, not refused)."""
+        try:
+            self.keys.robot_of(msg.key)
+            pose = Pose.from_bytes(msg.payload)
+        except (MessageError, ValueError):
+            return False
+        return self.nav.pose_refusal(pose, now) is None
 
     def _on_pose(self, rid: str, pose: Pose, now: float) -> None:
         why = self.nav.pose_refusal(pose, now)
@@ -264,13 +299,19 @@ class NavService:
         return self._pubs[rid]
 
     async def _wait_for_work(self, tick_s: float) -> None:
-        """Until a map change (``_on_map``) or, at the latest, one tick."""
-        if not self._wake.is_set():
+        """Until a map change (``_on_map``) or, at the latest, one tick. It awaits a bare future,
+        not ``wait_for(event.wait())``: that wakes the pass two loop iterations after the change,
+        and under a flood each iteration holds a map step of ``ccd.max_step_s``."""
+        if not self._woken:
+            loop = asyncio.get_running_loop()
+            fut = self._wake_fut = loop.create_future()
+            timer = loop.call_later(tick_s, lambda: fut.done() or fut.set_result(None))
             try:
-                await asyncio.wait_for(self._wake.wait(), tick_s)
-            except asyncio.TimeoutError:
-                pass
-        self._wake.clear()
+                await fut
+            finally:
+                timer.cancel()
+                self._wake_fut = None
+        self._woken = False
 
     async def _loop(self) -> None:
         tick_s = self.cfg.ccd.nav_tick_s

@@ -97,6 +97,43 @@ def _children_of(pids: set[int]) -> dict[int, int]:
     return out
 
 
+class CcdQuerier:
+    """The harness's queries to the CCD, on a Zenoh session of their own that is renewed after
+    ``renew_after`` empty answers in a row while the CCD process runs. A Zenoh 1.10 session that
+    saw a queryable go and come back (the CCD killed and restarted) can keep getting no replies
+    while its subscriptions work (eclipse-zenoh/zenoh#2767); a new session asks afresh. Robots
+    never query the CCD, so this is the harness's problem only. Thread-safe (one lock)."""
+
+    def __init__(self, cfg: ScenarioConfig, endpoint: str, ccd_running, renew_after: int = 3) -> None:
+        self._cfg, self._ep, self._running, self.renew_after = cfg, endpoint, ccd_running, renew_after
+        self._lock = threading.Lock()
+        self._bus: Bus | None = Bus.open(cfg.network, connect=[endpoint])
+        self._empty = 0
+        self.renewed = 0
+
+    def get(self, key: str, timeout_s: float) -> list[tuple[str, bytes]]:
+        with self._lock:
+            if self._bus is None:
+                return []
+            replies = self._bus.get(key, timeout_s)
+            if replies or not self._running():
+                self._empty = 0
+                return replies
+            self._empty += 1
+            if self._empty >= self.renew_after:
+                self._bus.close()
+                self._bus = Bus.open(self._cfg.network, connect=[self._ep])
+                self._empty = 0
+                self.renewed += 1
+            return replies
+
+    def close(self) -> None:
+        with self._lock:
+            if self._bus is not None:
+                self._bus.close()
+                self._bus = None
+
+
 class Soak:
     """One soak run: its processes, its samples, its verdicts."""
 
@@ -255,7 +292,7 @@ class Soak:
                     if inv.shape_distance_m(shape, x, y) < self.radius + 0.05:
                         self.exempt.add((rid, ev.obstacle_id))
 
-    def poll_ccd(self, bus: Bus) -> None:
+    def poll_ccd(self, bus: CcdQuerier) -> None:
         """Thread: status every ``--status-s``, map every ``--map-s`` (each a blocking query)."""
         next_map = 0.0
         while not self.stop.is_set():
@@ -532,12 +569,15 @@ class Soak:
             bus.subscribe(self.keys.robot_pose_all, self._on_pose)
             bus.subscribe(self.keys.robot_path_all, self._on_path)
             bus.subscribe(self.keys.world_events_all, self._on_world)
-            poller = threading.Thread(target=self.poll_ccd, args=(bus,), name="chaos-poll", daemon=True)
+            self.querier = CcdQuerier(cfg, self.ep, lambda: self._pid("ccd") is not None)
+            poller = threading.Thread(target=self.poll_ccd, args=(self.querier,), name="chaos-poll", daemon=True)
             poller.start()
             try:
                 return self._drive(bus, faults)
             finally:
                 self.stop.set()
+                poller.join(timeout=5.0)
+                self.querier.close()
                 poller.join(timeout=cfg.ccd.query_reply_timeout_s + 2)
 
     def _drive(self, bus: Bus, faults: list[Fault]) -> dict:
@@ -617,7 +657,7 @@ class Soak:
             time.sleep(0.1)
         final, prev = None, None
         while time.time() < t_stop + 15:
-            replies = bus.get(self.keys.ccd_status, timeout_s=2.0)
+            replies = self.querier.get(self.keys.ccd_status, timeout_s=2.0)
             if replies:
                 final = CcdStatus.model_validate_json(replies[0][1]).model_dump()
                 if prev and final["readings_received"] == prev["readings_received"] and final["readings_pending"] == 0:
@@ -663,6 +703,7 @@ class Soak:
                                   for r, w in self.stale.items()},
             "status_latency": inv.percentiles(self.status_lat), "status_failures": self.status_fail,
             "samples": dict(self.n_samples), "final_status": final,
+            "query_sessions_renewed": self.querier.renewed,
             "fault_log": [{k: (round(v - t0, 2) if k == "t_end" else v) for k, v in f.items() if k != "legs"}
                           for f in self.fault_log],
             "exit_codes": codes,
@@ -683,7 +724,8 @@ def print_table(rep: dict) -> None:
     print(f"robot loop stalls (no pose for > 0.3 s): {rep['robot_loop_stalls']}")
     sl = rep["status_latency"]
     print(f"ccd/status: p50 {sl['p50']} s, p95 {sl['p95']} s, max {sl['max']} s, "
-          f"{rep['status_failures']} unanswered while the CCD ran; samples {rep['samples']}")
+          f"{rep['status_failures']} unanswered while the CCD ran; samples {rep['samples']}; "
+          f"query session renewed {rep['query_sessions_renewed']} times (see CcdQuerier)")
 
 
 def build_parser() -> argparse.ArgumentParser:
