@@ -120,6 +120,30 @@ def _window_refresh(s, u, body, base, others, cleared, lethal, weight, r0, r1, c
     return out[:n].copy()
 
 
+@njit(cache=True)
+def _follow_kernel(changed, layer_base, layer_weight, base, weight, lethal, others, cleared):
+    """``CostField.follow``'s copy in one compiled pass (flat arrays): the layer's flag and
+    weight at each changed point, the effective flag from the overlays; the indices whose
+    effective flag or weight changed, in the order given."""
+    out = np.empty(changed.size, dtype=np.int64)
+    n = 0
+    for k in range(changed.size):
+        i = changed[k]
+        nb = layer_base[i]
+        nw = layer_weight[i]
+        base[i] = nb
+        moved = nw != weight[i]
+        weight[i] = nw
+        eff = (nb or others[i]) and not cleared[i]
+        if eff != lethal[i]:
+            moved = True
+        lethal[i] = eff
+        if moved:
+            out[n] = i
+            n += 1
+    return out[:n].copy()
+
+
 def raster_position(grid: Grid, x_m: float, y_m: float) -> tuple[float, float]:
     """Fractional raster coordinates (row, col) of a world point (row 0 = top, unclipped)."""
     return ((grid.height_m - y_m) / grid.resolution_m - 0.5, x_m / grid.resolution_m - 0.5)
@@ -271,16 +295,9 @@ class CostField:
         changed = np.asarray(changed, dtype=np.int64).reshape(-1)
         if not self._filled:
             raise PlanningError("follow() needs a field filled by update() first")
-        base, weight, lethal = self._base.reshape(-1), self._weight.reshape(-1), self._lethal.reshape(-1)
-        nb = np.asarray(layer_base).reshape(-1)[changed]
-        nw = np.asarray(layer_weight).reshape(-1)[changed]
-        base[changed] = nb
-        moved = nw != weight[changed]
-        weight[changed] = nw
-        eff = (nb | self._others.reshape(-1)[changed]) & ~self._cleared.reshape(-1)[changed]
-        moved |= eff != lethal[changed]
-        lethal[changed] = eff
-        out = changed[moved]
+        out = _follow_kernel(changed, np.asarray(layer_base).reshape(-1), np.asarray(layer_weight).reshape(-1),
+                             self._base.reshape(-1), self._weight.reshape(-1), self._lethal.reshape(-1),
+                             self._others.reshape(-1), self._cleared.reshape(-1))
         if not self._body_box.is_empty and not region.is_empty:
             win = self._body_box.expanded(self.margin, self.shape)
             reach = region.expanded(self.margin, self.shape)

@@ -4,7 +4,7 @@
 worker takes readings from ``tiles/{tile}/readings/*``, sends the fixed-point sums of the points
 that changed since its previous update on ``ccd/tiles/{tile}/sums`` (``tile_update``: exact
 values, a chain of deltas after one full update) and its counters on ``ccd/tiles/{tile}/status``
-every ``ccd.tile_publish_interval_s``, answers both keys as queryables (the sums key with a full
+at most every ``ccd.tile_publish_interval_s`` (a change after a quiet interval at once), answers both keys as queryables (the sums key with a full
 update of what it last sent: the coordinator's snapshot on a worker's start or after a gap), learns the robots from the
 coordinator's ``ccd/robot_discs``, and declares its liveliness token last, so whoever sees it
 can already ask.
@@ -44,6 +44,7 @@ class TileWorkerService(MapCoreFeed):
         self._sent = np.zeros(self.core.map.sums().shape, dtype=np.int64)
         self._seq = 0
         self._epoch = time.time_ns()  # a restart's updates are told from its predecessor's
+        self._change_fut: asyncio.Future | None = None  # the publisher waiting for a change
 
     async def start(self) -> None:
         await super().start()
@@ -75,11 +76,19 @@ class TileWorkerService(MapCoreFeed):
         else:
             super()._handle(msg)
 
+    def _changed(self, dirty: DirtyRegion, *, urgent: bool = False, step_follows: bool = False) -> None:
+        super()._changed(dirty, urgent=urgent, step_follows=step_follows)
+        if not self._pending_update.is_empty and self._change_fut is not None and not self._change_fut.done():
+            self._change_fut.set_result(None)
+
     async def _publish_sums_loop(self) -> None:
-        """The sums that changed (``tile_update``) and the worker's status, every
-        ``ccd.tile_publish_interval_s``; the first round is a full update of the whole tile."""
+        """The sums that changed (``tile_update``) and the worker's status, at most every
+        ``ccd.tile_publish_interval_s``: a change that comes after a quiet interval goes out at
+        once instead of at the next tick (every reroute waited half an interval for it), and the
+        status at least every two intervals. The first round is a full update of the whole tile."""
         period = self.cfg.ccd.tile_publish_interval_s
         self._pending_update = DirtyRegion.full(self.core.map.shape)
+        loop = asyncio.get_running_loop()
         while True:
             region, self._pending_update = self._pending_update, DirtyRegion.none()
             if self._seq == 0 or not region.is_empty:
@@ -87,7 +96,15 @@ class TileWorkerService(MapCoreFeed):
                 if payload is not None:
                     self._update_pub.put(payload)
             self._status_pub.put(self._status_bytes())
-            await asyncio.sleep(period)
+            await asyncio.sleep(period)  # the bound
+            if self._pending_update.is_empty:  # quiet: wait for a change, or the next status
+                fut = self._change_fut = loop.create_future()
+                timer = loop.call_later(period, lambda: fut.done() or fut.set_result(None))
+                try:
+                    await fut
+                finally:
+                    timer.cancel()
+                    self._change_fut = None
 
     def _update_bytes(self, local: DirtyRegion) -> bytes | None:
         """The next update of the chain: the points in ``local`` (tile-local) whose sums differ
