@@ -92,8 +92,10 @@ def one_run(batch_size: int | None, duration_s: float, workdir: Path, tag: str,
     with Processes() as procs:
         ccd_log = workdir / f"{tag}_ccd.log"
         ccd = ["benchmarks.profile_ccd", str(profile_to)] if profile_to else ["ccd_server.cli"]
+        # capacity: a newer round must not supersede (shed) an older one queued behind the flood
         procs.start([*ccd, "run", "--config", str(CONFIG), "--listen", ep_ccd, "--no-nav",
-                     "--no-baselines", "--report-s", "3600", "--log-level", "WARNING"], ccd_log)
+                     "--no-baselines", "--report-s", "3600", "--log-level", "WARNING",
+                     "--set", "ccd.backlog_latest_first=false"], ccd_log)
         raw = RawCounter(ep_raw, ep_ccd)
         try:
             if wait_until(lambda: raw.status(0.5), timeout_s=30, interval_s=0.2) is None:

@@ -119,8 +119,13 @@ def one_run(mode: str | None, rounds: int, physics, workdir: Path, tag: str) -> 
     with Processes() as procs:
         args = ["ccd_server.cli", "run", "--config", str(CONFIG), "--listen", ep, "--no-nav", "--no-baselines",
                 "--report-s", "3600", "--log-level", "WARNING",
-                # the whole run arrives at once: room for all of it, so nothing is shed
-                "--set", f"ccd.max_pending_readings={MAX_PENDING}"]
+                # the whole run arrives at once: room for all of it, so nothing is shed (not by
+                # count, not by age, not as superseded by a newer round: this measures capacity)
+                "--set", f"ccd.max_pending_readings={MAX_PENDING}", "--set", "ccd.max_backlog_age_s=1e6",
+                "--set", "ccd.backlog_latest_first=false",
+                # the run's rounds are stamped from 1 s ahead on (none expires while it is applied):
+                # a CCD refuses stamps beyond ccd.future_stamp_tolerance_s, so the bench widens it
+                "--set", "ccd.future_stamp_tolerance_s=1e6"]
         if tiled:
             args += ["--tiles", mode]
         ccd = procs.start(args, workdir / f"{tag}_ccd.log")

@@ -60,6 +60,10 @@ STOP_GRACE_S = 30.0        # the CCD stops its workers (SIGTERM, SIGKILL after 5
 LEASE_S = 5.0              # Zenoh lease of every process: 17 processes starting on 2 shared cores can
                            # starve a session's keep-alives for more than the default 1 s
 IDLE_S = 5.0
+# the dirty-rectangle tile format the changed-points one replaced (WSNT, removed from the protocol):
+# a 40-byte header ("<4sBBHQdIIII": magic, version, flags, map version, scale, the rectangle) and
+# 16 bytes per point of the rectangle (two int64 sums); kept here only as the comparison's baseline
+OLD_FORMAT_HEADER_BYTES = 40
 WARM_S = 8.0
 MEASURE_S = 30.0
 
@@ -74,7 +78,6 @@ def offline(cfg, tiles: str, rounds: int) -> dict:
     from sensor_nodes.sonar import SonarSimulator
     from wsn_common.cone_footprints import ConeFootprints
     from wsn_common.geometry import Grid, scenario_sensors
-    from wsn_common.protocol import TILE_SUMS_HEADER_SIZE
     from wsn_common.regions import DirtyRegion
     from wsn_common.tiling import TileLayout, bbox_meets
     from wsn_common.world import World
@@ -122,7 +125,7 @@ def offline(cfg, tiles: str, rounds: int) -> dict:
         rows.append({"kernel_s": t1 - t0, "encode_s": t2 - t1, "stitch_s": t3 - t2, "take_s": t4 - t3,
                      "map_update_s_per_point": (t5 - t4) / max(flat.size, 1),
                      "bytes": len(payload),
-                     "old_bytes": TILE_SUMS_HEADER_SIZE + 16 * dirty.size, "changed_values": int(index[0].size + index[1].size),
+                     "old_bytes": OLD_FORMAT_HEADER_BYTES + 16 * dirty.size, "changed_values": int(index[0].size + index[1].size),
                      "changed_points": int(np.union1d(index[0], index[1]).size)})
     exact = bool(np.array_equal(stitched.sums(tile.region), fmap.sums()))
     # before: the coordinator's ccd/map/updates over the bounding box of the changes, which at

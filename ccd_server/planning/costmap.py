@@ -144,6 +144,14 @@ def _follow_kernel(changed, layer_base, layer_weight, base, weight, lethal, othe
     return out[:n].copy()
 
 
+def update_window(shape: tuple[int, int], margin: int, filled: bool, region: DirtyRegion | None) -> DirtyRegion:
+    """Where a map change inside ``region`` can change footprint flags: the region grown by the
+    footprint's ``margin`` (points), or the whole raster for None and a first fill."""
+    if region is None or not filled:
+        return DirtyRegion.full(shape)
+    return region.expanded(margin, shape)
+
+
 def raster_position(grid: Grid, x_m: float, y_m: float) -> tuple[float, float]:
     """Fractional raster coordinates (row, col) of a world point (row 0 = top, unclipped)."""
     return ((grid.height_m - y_m) / grid.resolution_m - 0.5, x_m / grid.resolution_m - 0.5)
@@ -273,10 +281,7 @@ class CostField:
         u = np.asarray(u)
         if s.shape != self.shape or u.shape != self.shape:
             raise PlanningError(f"S and U must have shape {self.shape}, got {s.shape} and {u.shape}")
-        if region is None or not self._filled:
-            window = DirtyRegion.full(self.shape)
-        else:
-            window = region.expanded(self.margin, self.shape)
+        window = update_window(self.shape, self.margin, self._filled, region)
         self._filled = True
         if window.is_empty:
             return np.empty(0, dtype=np.int64)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ccd_server.planning.costmap import _window_refresh
+from ccd_server.planning.costmap import _window_refresh, update_window
 from wsn_common.config import PlannerConfig
 from wsn_common.discs import DISC_TOLERANCE, disc_half_widths
 from wsn_common.errors import PlanningError
@@ -61,10 +61,7 @@ class FootprintLayer:
         u = np.asarray(u, dtype=np.float64)
         if s.shape != self.shape or u.shape != self.shape:
             raise PlanningError(f"S and U must have shape {self.shape}, got {s.shape} and {u.shape}")
-        if region is None or not self._filled:
-            window = DirtyRegion.full(self.shape)
-        else:
-            window = region.expanded(self.margin, self.shape)
+        window = update_window(self.shape, self.margin, self._filled, region)
         self._filled = True
         if window.is_empty:
             return np.empty(0, dtype=np.int64)

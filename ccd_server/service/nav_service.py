@@ -38,6 +38,7 @@ from ccd_server.service.map_feed import NavigableMap
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError, PlanningError
 from wsn_common.io.inbox import AsyncInbox
+from wsn_common.io.wakeup import Wakeup
 from wsn_common.io.transport import Transport
 from wsn_common.protocol import (FleetState, Goal, GoalCancel, Keys, NoPathDetail, Pose, RobotDescription,
                                  RobotLeave)
@@ -103,8 +104,7 @@ class NavService:
         self._last_fleet_t = -1e18
         self._tokens: set[str] = set()  # robots whose liveliness token is up
         self._discs_changed = False
-        self._woken = False  # a map change came since the last pass (_on_map)
-        self._wake_fut: asyncio.Future | None = None  # what _wait_for_work awaits, when it does
+        self._wake = Wakeup()  # set by a map change: run a pass now
         self._dirty_t: float | None = None  # time.time() of the first change not yet synced
 
     async def start(self) -> None:
@@ -138,9 +138,7 @@ class NavService:
         if self._dirty_t is None:
             self._dirty_t = time.time()
         self._dirty = self._dirty.union(dirty)
-        self._woken = True
-        if self._wake_fut is not None and not self._wake_fut.done():
-            self._wake_fut.set_result(None)
+        self._wake.set()
 
     def _on_messages(self, items: list) -> None:
         self._discs_changed = False
@@ -298,26 +296,11 @@ class NavService:
             self._pubs[rid] = self.bus.publisher(self.keys.robot_path(rid), command=True, json_payload=True)
         return self._pubs[rid]
 
-    async def _wait_for_work(self, tick_s: float) -> None:
-        """Until a map change (``_on_map``) or, at the latest, one tick. It awaits a bare future,
-        not ``wait_for(event.wait())``: that wakes the pass two loop iterations after the change,
-        and under a flood each iteration holds a map step of ``ccd.max_step_s``."""
-        if not self._woken:
-            loop = asyncio.get_running_loop()
-            fut = self._wake_fut = loop.create_future()
-            timer = loop.call_later(tick_s, lambda: fut.done() or fut.set_result(None))
-            try:
-                await fut
-            finally:
-                timer.cancel()
-                self._wake_fut = None
-        self._woken = False
-
     async def _loop(self) -> None:
         tick_s = self.cfg.ccd.nav_tick_s
         last_tick = time.monotonic()
         while True:
-            await self._wait_for_work(tick_s)
+            await self._wake.wait(tick_s)  # a map change (_on_map) or, at the latest, one tick
             tick = time.monotonic()
             stall_s = tick - last_tick - tick_s
             last_tick = tick

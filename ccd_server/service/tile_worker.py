@@ -24,6 +24,7 @@ from ccd_server.service.feed_messages import RobotDiscsArrived
 from wsn_common.config import ScenarioConfig
 from wsn_common.errors import MessageError
 from wsn_common.io.transport import Transport
+from wsn_common.io.wakeup import Wakeup
 from ccd_server.mapping.tile_update import changed_points, nonzero_points
 from wsn_common.tile_updates import TileUpdate, encode_tile_update
 from wsn_common.protocol import RobotDiscs
@@ -44,7 +45,7 @@ class TileWorkerService(MapCoreFeed):
         self._sent = np.zeros(self.core.map.sums().shape, dtype=np.int64)
         self._seq = 0
         self._epoch = time.time_ns()  # a restart's updates are told from its predecessor's
-        self._change_fut: asyncio.Future | None = None  # the publisher waiting for a change
+        self._change = Wakeup()  # a change for the publisher (_publish_sums_loop)
 
     async def start(self) -> None:
         await super().start()
@@ -78,8 +79,8 @@ class TileWorkerService(MapCoreFeed):
 
     def _changed(self, dirty: DirtyRegion, *, urgent: bool = False, step_follows: bool = False) -> None:
         super()._changed(dirty, urgent=urgent, step_follows=step_follows)
-        if not self._pending_update.is_empty and self._change_fut is not None and not self._change_fut.done():
-            self._change_fut.set_result(None)
+        if not self._pending_update.is_empty:
+            self._change.set()
 
     async def _publish_sums_loop(self) -> None:
         """The sums that changed (``tile_update``) and the worker's status, at most every
@@ -88,7 +89,6 @@ class TileWorkerService(MapCoreFeed):
         status at least every two intervals. The first round is a full update of the whole tile."""
         period = self.cfg.ccd.tile_publish_interval_s
         self._pending_update = DirtyRegion.full(self.core.map.shape)
-        loop = asyncio.get_running_loop()
         while True:
             region, self._pending_update = self._pending_update, DirtyRegion.none()
             if self._seq == 0 or not region.is_empty:
@@ -98,13 +98,8 @@ class TileWorkerService(MapCoreFeed):
             self._status_pub.put(self._status_bytes())
             await asyncio.sleep(period)  # the bound
             if self._pending_update.is_empty:  # quiet: wait for a change, or the next status
-                fut = self._change_fut = loop.create_future()
-                timer = loop.call_later(period, lambda: fut.done() or fut.set_result(None))
-                try:
-                    await fut
-                finally:
-                    timer.cancel()
-                    self._change_fut = None
+                self._change.clear()
+                await self._change.wait(period)
 
     def _update_bytes(self, local: DirtyRegion) -> bytes | None:
         """The next update of the chain: the points in ``local`` (tile-local) whose sums differ
