@@ -372,3 +372,25 @@ def test_silent_robots_expire_and_leave_the_other_plans():
 ])
 def test_pose_refusals(pose, why):
     assert navigator().pose_refusal(pose, 100.0) == why
+
+
+def test_driving_along_the_plan_does_not_replan_but_leaving_it_does():
+    """A robot's own footprint moving along its plan is no reason to replan (20 robots doing so
+    on every pose took the warehouse CCD a core); one that left its plan (a retreat) is replanned
+    on the next bounded pass even when the map does not change."""
+    S, U = free_map()
+    S[box(0.2, 0.7, 0.4, 0.9)] = 0.4  # dark where the robot will step aside: its own disc clears it
+    nav = navigator(S, U)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    first = only(nav.due(0.0, 1))
+    assert first.reason == PlanReason.NEW_GOAL
+    tr = nav.robots["a"]
+    # along the plan, well past the rate bound: nothing to replan, only keep-alives
+    nav.set_pose("a", Pose(x=START[0] + 0.1, y=START[1], stamp=1.0), now=1.0)
+    assert not tr.dirty
+    assert all(m.reason == PlanReason.REFRESH for _, m in nav.due(1.0, 1))
+    # off the plan (0.3 m aside): marked, and replanned at the bound
+    nav.set_pose("a", Pose(x=START[0] + 0.1, y=START[1] + 0.3, stamp=2.0), now=2.0)
+    assert tr.dirty
+    nav.due(2.0 + STEP_S, 1)
+    assert not tr.dirty and tr.last_plan_t == 2.0 + STEP_S

@@ -371,12 +371,13 @@ class Navigator:
 
     def _feed(self, tr: RobotTrack, changed: np.ndarray, *, near_path_matters: bool = True) -> None:
         """Hand changed costs to the robot's search. Its own footprint moving (``near_path_matters``
-        False) marks it for a replan only while it has no plan: a plan is not worse because the
-        robot drove along it, and 20 robots replanning on every pose cost the CCD a core."""
+        False) marks it for a replan only while it has no plan or has left it (a retreat): a plan
+        is not worse because the robot drove along it, and 20 robots replanning on every pose
+        cost the CCD a core."""
         if changed.size == 0 or tr.planner is None or tr.cost is None:
             return
         tr.planner.update(changed, tr.cost.weight, tr.cost.lethal)
-        if near_path_matters or not isinstance(tr.plan, Plan):
+        if near_path_matters or not isinstance(tr.plan, Plan) or self.off_plan(tr):
             tr.dirty = True
         if near_path_matters and tr.corridor is not None and tr.corridor.touches(changed, self.grid.shape[1]):
             tr.touched_corridor = True
