@@ -92,10 +92,15 @@ def first_conflict(ahead: np.ndarray, radius_m: float, others: Iterable[Disc],
     closer than at ``ahead[0]`` (where the robot is now).
     """
     here = ahead[0]
+    # every point of the motion lies within its path length of here: a disc farther than
+    # that plus ``need`` cannot be reached (20 robots on a floor: most of them, every step)
+    reach_m = float(np.sum(np.hypot(*np.diff(ahead, axis=0).T))) if len(ahead) > 1 else 0.0
     worst: tuple[float, Disc] | None = None
     for d in others:
         need = radius_m + d.radius_m + margin_m
         now_m = math.hypot(here[0] - d.x, here[1] - d.y)
+        if now_m - reach_m >= need:
+            continue
         closest = closest_approach_m(ahead, d.x, d.y)
         if closest < need and closest < now_m - CLOSER_EPS_M:
             if worst is None or closest < worst[0]:

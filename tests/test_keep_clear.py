@@ -92,3 +92,19 @@ def test_driving_with_the_guard_never_comes_closer_than_the_separation():
     assert min(gaps) >= NEED - 1e-9  # never closer than the sum of radii plus the margin
     assert min(gaps) < NEED + 0.35  # and it did come near: the guard stopped it, not the goal
     assert math.hypot(state.x - goal[0], state.y - goal[1]) < 0.01  # on its way again, arrived
+
+
+def test_far_discs_skipped_by_the_reach_bound_give_the_same_answer_as_checking_every_disc():
+    """first_conflict skips discs beyond the motion's reach; over random motions and discs its
+    answer is the brute-force one (every disc's closest approach)."""
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        wps = rng.uniform(0, 2, size=(rng.integers(1, 5), 2))
+        ahead = path_ahead(rng.uniform(0, 2, 2), wps, 0, LOOKAHEAD)
+        discs = [Disc(*rng.uniform(0, 2, 2), rng.uniform(0.05, 0.2), f"d{k}") for k in range(8)]
+        here = ahead[0]
+        hits = [(closest_approach_m(ahead, d.x, d.y), d) for d in discs
+                if closest_approach_m(ahead, d.x, d.y) < R + d.radius_m + MARGIN
+                and closest_approach_m(ahead, d.x, d.y) < math.hypot(here[0] - d.x, here[1] - d.y) - 1e-6]
+        expected = min(hits, key=lambda h: h[0])[1] if hits else None
+        assert first_conflict(ahead, R, discs, MARGIN) == expected

@@ -144,12 +144,18 @@ def _follow_kernel(changed, layer_base, layer_weight, base, weight, lethal, othe
     return out[:n].copy()
 
 
-def update_window(shape: tuple[int, int], margin: int, filled: bool, region: DirtyRegion | None) -> DirtyRegion:
-    """Where a map change inside ``region`` can change footprint flags: the region grown by the
+def update_window(shape: tuple[int, int], margin: int, filled: bool, s: np.ndarray, u: np.ndarray,
+                  region: DirtyRegion | None) -> tuple[np.ndarray, np.ndarray, DirtyRegion]:
+    """``s`` and ``u`` as float64 arrays of ``shape`` (``PlanningError`` otherwise), and where a
+    map change inside ``region`` can change footprint flags: the region grown by the
     footprint's ``margin`` (points), or the whole raster for None and a first fill."""
+    s = np.asarray(s, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    if s.shape != shape or u.shape != shape:
+        raise PlanningError(f"S and U must have shape {shape}, got {s.shape} and {u.shape}")
     if region is None or not filled:
-        return DirtyRegion.full(shape)
-    return region.expanded(margin, shape)
+        return s, u, DirtyRegion.full(shape)
+    return s, u, region.expanded(margin, shape)
 
 
 def raster_position(grid: Grid, x_m: float, y_m: float) -> tuple[float, float]:
@@ -277,11 +283,7 @@ class CostField:
         PlanningError
             ``s`` or ``u`` does not have ``self.shape``.
         """
-        s = np.asarray(s)
-        u = np.asarray(u)
-        if s.shape != self.shape or u.shape != self.shape:
-            raise PlanningError(f"S and U must have shape {self.shape}, got {s.shape} and {u.shape}")
-        window = update_window(self.shape, self.margin, self._filled, region)
+        s, u, window = update_window(self.shape, self.margin, self._filled, s, u, region)
         self._filled = True
         if window.is_empty:
             return np.empty(0, dtype=np.int64)

@@ -20,7 +20,6 @@ import numpy as np
 from ccd_server.planning.costmap import _window_refresh, update_window
 from wsn_common.config import PlannerConfig
 from wsn_common.discs import DISC_TOLERANCE, disc_half_widths
-from wsn_common.errors import PlanningError
 from wsn_common.regions import DirtyRegion
 
 
@@ -57,11 +56,7 @@ class FootprintLayer:
     def update(self, s: np.ndarray, u: np.ndarray, region: DirtyRegion | None) -> np.ndarray:
         """Take the map's change inside ``region`` (None, and the first call: everywhere); return
         the sorted flat indices whose footprint flag or weight changed."""
-        s = np.asarray(s, dtype=np.float64)
-        u = np.asarray(u, dtype=np.float64)
-        if s.shape != self.shape or u.shape != self.shape:
-            raise PlanningError(f"S and U must have shape {self.shape}, got {s.shape} and {u.shape}")
-        window = update_window(self.shape, self.margin, self._filled, region)
+        s, u, window = update_window(self.shape, self.margin, self._filled, s, u, region)
         self._filled = True
         if window.is_empty:
             return np.empty(0, dtype=np.int64)

@@ -9,7 +9,8 @@ Why one process: twenty ``robot-client`` interpreters cost twenty times the impo
 memory (about 100 MB each) on a 2-core machine that also runs the CCD and its tile workers.
 Each robot here is what ``robot-client run`` is, a ``robot_client.client.RobotClient`` (its own
 ``RobotLink`` to the CCD, the pure ``PlanFollower`` and kinematics, keep-clear), all over one
-Zenoh session and stepped by one loop at ``robot.pose_rate_hz``.
+Zenoh session (``SharedSubscriptions``: one subscription per key for all of them, not 20) and
+stepped by one loop at ``robot.pose_rate_hz``.
 
 Robot ``k`` starts at depot spot ``k`` (``warehouse_trips.home_spots``: robot 0 at exactly the
 depot, (5 m, 5 m)) and drives the legs of ``warehouse_trips.robot_legs``: pick, pick, dock
@@ -40,6 +41,8 @@ from robot_client.follower import FollowerStatus
 from robot_client.kinematics import step
 from wsn_common.config import ScenarioConfig, load_config
 from wsn_common.errors import ConfigError, MessageError
+from wsn_common.io.shared_subscriptions import SharedSubscriptions
+from wsn_common.io.transport import Transport
 from wsn_common.io.zenoh_bus import Bus
 from wsn_common.protocol import Goal, PlanReason
 
@@ -59,7 +62,7 @@ TRACE_EVERY_S = 0.5      # trajectory samples kept in the trace
 class Picker:
     """One robot: its client and its legs."""
 
-    def __init__(self, cfg: ScenarioConfig, bus: Bus, robot_id: str, start: tuple[float, float],
+    def __init__(self, cfg: ScenarioConfig, bus: Transport, robot_id: str, start: tuple[float, float],
                  legs: list[Leg]) -> None:
         self.robot_id = robot_id
         self.legs = legs
@@ -127,7 +130,7 @@ class Picker:
                 "distance_m": float(self.client.follower.distance_travelled)}
 
 
-def make_pickers(cfg: ScenarioConfig, bus: Bus, n: int, seed: int) -> list[Picker]:
+def make_pickers(cfg: ScenarioConfig, bus: Transport, n: int, seed: int) -> list[Picker]:
     clearance = cfg.robot.radius_m + CLEARANCE_EXTRA_M
     depots = home_spots(cfg, DEPOT_XY, n, SPACING_M, clearance)
     docks = home_spots(cfg, DOCK_XY, n, SPACING_M, clearance)
@@ -139,7 +142,7 @@ def make_pickers(cfg: ScenarioConfig, bus: Bus, n: int, seed: int) -> list[Picke
 
 def run(cfg: ScenarioConfig, connect: str, n: int, seed: int, duration_s: float, stop: threading.Event) -> dict:
     with Bus.open(cfg.network, connect=[connect]) as bus:
-        pickers = make_pickers(cfg, bus, n, seed)
+        pickers = make_pickers(cfg, SharedSubscriptions(bus), n, seed)
         for p in pickers:
             p.start()
         dt = 1.0 / cfg.robot.pose_rate_hz
