@@ -113,6 +113,10 @@ async def test_attack2_a_forged_seq_jump_does_not_clear_an_obstacle_nor_lock_out
         # (ccd.backlog_latest_first) and it would only be counted as dropped, never checked
         await ccd.fed(st0.readings_received + (2 * k + 1) * 64)
         ccd.feed(1, ECHO_M)
+        # and the real batch applied before the next forged one: queued behind it, the newer
+        # batch of the same sensors would supersede it (slow first steps in a fresh clone)
+        await wait_for(lambda: ccd.maps.status().readings_applied >= st0.readings_applied + (k + 1) * 64,
+                       what="the real batch applied")
     await ccd.fed(st0.readings_received + 6 * 64)
     st = await ccd.status()
     assert float(ccd.safe()[unsafe].max()) < ccd.cfg.planner.safe_threshold  # the obstacle stays unsafe

@@ -394,3 +394,21 @@ def test_driving_along_the_plan_does_not_replan_but_leaving_it_does():
     assert tr.dirty
     nav.due(2.0 + STEP_S, 1)
     assert not tr.dirty and tr.last_plan_t == 2.0 + STEP_S
+
+
+def test_a_reroute_goes_out_first_and_a_new_goal_waits_one_pass_behind_it():
+    """An obstacle on a plan and another robot's new goal in the same pass: the reroute is
+    planned and sent alone (a new goal's whole search would delay it), the new goal next pass."""
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    assert only(nav.due(0.0, 1)).reason == PlanReason.NEW_GOAL
+    nav.set_pose("b", Pose(x=0.2, y=0.15, stamp=1.0), now=1.0)
+    nav.set_goal("b", Goal(x=1.3, y=0.15), now=1.0)
+    S, U = free_map()
+    S[box(0.6, 0.4, 0.7, 0.6)] = 0.0  # across a's straight plan
+    change_map(nav, S, U)
+    first = dict(nav.due(1.0, 2))
+    assert "b" not in first and first["a"].reason == PlanReason.MAP_CHANGED
+    assert nav.robots["b"].new_goal
+    second = dict(nav.due(1.01, 2))
+    assert "b" in second and not nav.robots["b"].new_goal  # planned (the fleet may hold it: a wait)

@@ -494,6 +494,8 @@ class Navigator:
         pc = self.cfg.planner
         refresh_s = self.cfg.robot.stale_plan_s / 3.0
         fresh: dict[str, PathMsg] = {}
+        hit: list[RobotTrack] = []
+        new_goals: list[RobotTrack] = []
         bounded: list[RobotTrack] = []
         for tr in self.robots.values():
             self._expire_avoid(tr, now)
@@ -502,12 +504,22 @@ class Navigator:
                 continue
             # the rate bound waits for nothing on the current path: an obstacle on it is
             # replanned around in the pass that brought it, and so is a new goal
-            if tr.new_goal or self._path_hit(tr):
-                msg = self._replan(tr, now, map_version)
-                if msg is not None:
-                    fresh[tr.robot_id] = msg
+            if self._path_hit(tr):
+                hit.append(tr)
+            elif tr.new_goal:
+                new_goals.append(tr)
             elif now - tr.last_plan_t >= pc.replan_min_interval_s:
                 bounded.append(tr)
+        for tr in hit:
+            msg = self._replan(tr, now, map_version)
+            if msg is not None:
+                fresh[tr.robot_id] = msg
+        # a new goal's search is a whole one (~20 ms on the warehouse's 500 x 500 raster): behind
+        # a reroute it waits for the next pass, a tick later, instead of delaying the reroute
+        for tr in [] if fresh else new_goals:
+            msg = self._replan(tr, now, map_version)
+            if msg is not None:
+                fresh[tr.robot_id] = msg
         bounded.sort(key=lambda t: t.last_plan_t)  # the longest waiting first; the rest next pass
         # a pass that reroutes around an obstacle publishes that first: the bounded ones wait a pass
         for tr in [] if fresh else bounded[:pc.max_bounded_replans_per_pass]:
