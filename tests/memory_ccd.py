@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 
 import numpy as np
 
+from ccd_server.service.map_service import MapService
 from wsn_common.config import ScenarioConfig
 from wsn_common.geometry import scenario_sensors
 from wsn_common.io.memory_bus import MemoryBus, MemoryNetwork
@@ -103,3 +105,19 @@ async def free_map_ccd(cfg: ScenarioConfig, network: MemoryNetwork):
     network.settle()
     await wait_for(lambda: maps.status().readings_applied == 10 * n, what="map warm-up")
     return maps, nav
+
+
+@contextlib.asynccontextmanager
+async def played_map_service(cfg: ScenarioConfig):
+    """``(network, service, node)``: a whole-map service started on a fresh memory network with
+    one played node announcing its sensors; the service stopped and the network closed after."""
+    net = MemoryNetwork()
+    service = MapService(cfg, net.bus())
+    await service.start()
+    node = PlayedNode(cfg, net)
+    node.start()
+    try:
+        yield net, service, node
+    finally:
+        await service.stop()
+        net.close()

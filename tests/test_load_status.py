@@ -16,12 +16,11 @@ import numpy as np
 import pytest
 
 from ccd_server.service.map_service import MapService
-from wsn_common.io.memory_bus import MemoryNetwork
 from wsn_common.io.zenoh_bus import Bus
 from wsn_common.protocol import CcdStatus, Keys
 
 from conftest import wait_for
-from memory_ccd import PlayedNode
+from memory_ccd import played_map_service
 from test_load_accounting import Flooder
 from test_map_service import small_cfg
 
@@ -35,14 +34,9 @@ def timed_status(bus, key: str, timeout_s: float = 5.0) -> tuple[float, CcdStatu
 
 async def test_a_blocked_loop_still_answers_status_at_once_from_the_snapshot():
     cfg = small_cfg()
-    net = MemoryNetwork()
-    service = MapService(cfg, net.bus())
-    await service.start()
-    node = PlayedNode(cfg, net)
-    node.start()
-    peer = net.bus()
-    loop = asyncio.get_running_loop()
-    try:
+    async with played_map_service(cfg) as (net, service, node):
+        peer = net.bus()
+        loop = asyncio.get_running_loop()
         await wait_for(lambda: service.status().sensors_alive == 64, what="placements accepted")
         node.put(node.round(time.time()))
         net.settle()
@@ -58,9 +52,6 @@ async def test_a_blocked_loop_still_answers_status_at_once_from_the_snapshot():
         dt, st = await query
         assert st is not None and st.readings_applied == 64 and st.sensors_alive == 64
         assert dt < 0.4, f"status waited {dt:.3f} s behind the blocked loop"
-    finally:
-        await service.stop()
-        net.close()
 
 
 @pytest.mark.timeout(60)
