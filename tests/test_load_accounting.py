@@ -18,12 +18,11 @@ import pytest
 
 from ccd_server.service.map_service import MapService
 from wsn_common.io.inbox import AsyncInbox
-from wsn_common.io.memory_bus import MemoryNetwork
 from wsn_common.io.zenoh_bus import Bus
 from wsn_common.protocol import CcdStatus, peek_reading_count
 
 from conftest import wait_for
-from memory_ccd import PlayedNode
+from memory_ccd import PlayedNode, played_map_service
 from test_map_service import small_cfg
 
 
@@ -95,12 +94,7 @@ async def test_inbox_refusals_are_handed_over_on_the_loop_exactly_once():
 
 async def test_memory_flood_stop_mid_burst_and_late_samples_are_all_accounted():
     cfg = small_cfg(ccd={"max_pending_readings": 300, "max_pending_batches": 8, "max_readings_per_step": 64})
-    net = MemoryNetwork()
-    service = MapService(cfg, net.bus())
-    await service.start()
-    node = PlayedNode(cfg, net)
-    node.start()
-    try:
+    async with played_map_service(cfg) as (net, service, node):  # its own stop again at the end: a no-op
         await wait_for(lambda: service.status().sensors_alive == 64, what="placements accepted")
         sent = 0
         for k in range(200):  # the loop does not run meanwhile: the inbox refuses beyond 8
@@ -117,8 +111,6 @@ async def test_memory_flood_stop_mid_burst_and_late_samples_are_all_accounted():
         assert service.backlog.counters.batches_refused > 0 and service.backlog.counters.batches_shed > 0
         assert st.readings_pending == 0 and st.readings_received == sent
         assert accounted(st) == sent and st.readings_lost == 0
-    finally:
-        net.close()
 
 
 @pytest.mark.timeout(60)

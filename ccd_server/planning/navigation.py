@@ -9,12 +9,12 @@ service feeds ``Navigator`` three kinds of input and asks it what to publish:
 - ``set_pose``: moves the robot's start, its cleared disc and the other robots' lethal discs.
 - ``set_goal``: a new planner.
 
-``due(now)`` replans (a cheap D* Lite repair) the robots whose costs changed: at once for a new
-goal or when what is left of the plan now crosses a lethal point after a change on its corridor;
-otherwise at most once per ``replan_min_interval_s`` and at most
-``max_bounded_replans_per_pass`` robots a pass, the longest waiting first (the robot's own
-footprint moving is no reason at all while it has a plan). It returns
-a ``PathMsg`` only when the robot should change course:
+``due(now)`` replans (a cheap D* Lite repair) the robots whose costs changed: at once when what
+is left of the plan now crosses a lethal point after a change on its corridor, and for a new
+goal (one pass later when the pass reroutes a robot); otherwise at most once per
+``replan_min_interval_s`` and at most ``max_bounded_replans_per_pass`` robots a pass, the
+longest waiting first (the robot's own footprint moving is no reason at all while it has a
+plan). It returns a ``PathMsg`` only when the robot should change course:
 what is left of the current plan crosses a lethal point now, or the repaired path is cheaper
 than it by more than ``cfg.planner.cheaper_fraction`` (``map_changed`` when the change touched
 the current path's corridor, ``cheaper_path`` when it happened elsewhere); for a new goal
@@ -503,29 +503,24 @@ class Navigator:
             if tr.planner is None or tr.pose is None or not tr.dirty:
                 continue
             # the rate bound waits for nothing on the current path: an obstacle on it is
-            # replanned around in the pass that brought it, and so is a new goal
+            # replanned around in the pass that brought it
             if self._path_hit(tr):
                 hit.append(tr)
             elif tr.new_goal:
                 new_goals.append(tr)
             elif now - tr.last_plan_t >= pc.replan_min_interval_s:
                 bounded.append(tr)
-        for tr in hit:
-            msg = self._replan(tr, now, map_version)
-            if msg is not None:
-                fresh[tr.robot_id] = msg
-        # a new goal's search is a whole one (~20 ms on the warehouse's 500 x 500 raster): behind
-        # a reroute it waits for the next pass, a tick later, instead of delaying the reroute
-        for tr in [] if fresh else new_goals:
-            msg = self._replan(tr, now, map_version)
-            if msg is not None:
-                fresh[tr.robot_id] = msg
         bounded.sort(key=lambda t: t.last_plan_t)  # the longest waiting first; the rest next pass
-        # a pass that reroutes around an obstacle publishes that first: the bounded ones wait a pass
-        for tr in [] if fresh else bounded[:pc.max_bounded_replans_per_pass]:
-            msg = self._replan(tr, now, map_version)
-            if msg is not None:
-                fresh[tr.robot_id] = msg
+        # each group only in a pass the groups before it sent nothing in: a reroute goes out
+        # first, a new goal's whole search (~20 ms on the warehouse's 500 x 500 raster) waits a
+        # pass behind it, and the bounded repairs wait behind both
+        for group in (hit, new_goals, bounded[:pc.max_bounded_replans_per_pass]):
+            if fresh:
+                break
+            for tr in group:
+                msg = self._replan(tr, now, map_version)
+                if msg is not None:
+                    fresh[tr.robot_id] = msg
         for tr in self.robots.values():
             self._check_arrival(tr)
         if self.cfg.fleet.enabled:
