@@ -412,3 +412,31 @@ def test_a_reroute_goes_out_first_and_a_new_goal_waits_one_pass_behind_it():
     assert nav.robots["b"].new_goal
     second = dict(nav.due(1.01, 2))
     assert "b" in second and not nav.robots["b"].new_goal  # planned (the fleet may hold it: a wait)
+
+
+def test_an_obstacle_on_the_waypoint_segments_but_off_the_raster_path_is_a_reroute():
+    """The robot drives the straight segments between its waypoints, which can lie far from the
+    raster path they were cut from (a slanted segment replaces a diagonal and a straight run):
+    an obstacle on the segments is replanned around at once, before the rate bound, even where
+    the raster path misses it (in the warehouse such robots drove on for a second)."""
+    start, goal = (0.15, 0.15), (1.35, 0.8)
+    nav = navigator(pose=start)
+    nav.set_goal("a", Goal(x=goal[0], y=goal[1]), now=0.0)
+    first = only(nav.due(0.0, 1))
+    assert first.reason == PlanReason.NEW_GOAL and len(first.waypoints) == 2  # one straight segment
+    raster = path_xy(nav)
+    t = np.linspace(0.0, 1.0, 200)[:, None]
+    line = np.asarray(start) + t * (np.asarray(goal) - np.asarray(start))
+    gap = np.hypot(line[:, None, 0] - raster[None, :, 0], line[:, None, 1] - raster[None, :, 1]).min(axis=1)
+    x, y = line[int(np.argmax(gap))]
+    half = 0.02
+    assert gap.max() > RADIUS + half + 2 * RES  # the raster path's footprint misses the box
+    S, U = free_map()
+    bad = box(x - half, y - half, x + half, y + half)
+    S[bad] = 0.0
+    change_map(nav, S, U)
+    msg = only(nav.due(0.5 * STEP_S, 2))  # before the rate bound: only a reroute replans
+    assert msg.reason == PlanReason.MAP_CHANGED
+    w = np.asarray(msg.waypoints)
+    seg = np.concatenate([w[i] + t * (w[i + 1] - w[i]) for i in range(len(w) - 1)])
+    assert np.hypot(seg[:, None, 0] - X[bad][None, :], seg[:, None, 1] - Y[bad][None, :]).min() > RADIUS

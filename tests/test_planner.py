@@ -16,7 +16,7 @@ from wsn_common.errors import PlanningError
 from wsn_common.geometry import Grid
 from wsn_common.gridsearch import dstar_lite
 from wsn_common.gridsearch import (DEFAULT_COST_TOLERANCE, IncrementalPlanner, NoPath, Plan, astar, edge_cost,
-                                   octile, path_cost, rc_to_xy, waypoints, xy_to_rc)
+                                   octile, path_cost, polyline_supercover, rc_to_xy, waypoints, xy_to_rc)
 from wsn_common.protocol import NoPathDetail
 from wsn_common.regions import DirtyRegion
 
@@ -432,3 +432,38 @@ def test_waypoint_tolerance_is_a_parameter():
             np.testing.assert_array_equal(got.waypoints_rc, waypoints(got.path_rc, w, leth, 1.0, tol))
             answers.add(len(got.waypoints_rc))
     assert len(answers) > 1  # the tolerance made a difference on this field
+
+
+def touched_exactly(a, b):
+    """Raster points whose closed unit square the segment a-b meets, in exact arithmetic
+    (Liang-Barsky clipping on fractions: corner crossings count both side points)."""
+    from fractions import Fraction
+
+    (r0, c0), (r1, c1) = a, b
+    out = set()
+    for r in range(min(r0, r1) - 1, max(r0, r1) + 2):
+        for c in range(min(c0, c1) - 1, max(c0, c1) + 2):
+            lo, hi = Fraction(0), Fraction(1)
+            for p0, d, q in ((r0, r1 - r0, r), (c0, c1 - c0, c)):
+                a_, b_ = Fraction(2 * q - 1, 2) - p0, Fraction(2 * q + 1, 2) - p0  # p0 + t d in [a_, b_] + p0
+                if d == 0:
+                    if not a_ <= 0 <= b_:
+                        lo, hi = Fraction(1), Fraction(0)
+                    continue
+                t0, t1 = sorted((a_ / d, b_ / d))
+                lo, hi = max(lo, t0), min(hi, t1)
+            if lo <= hi:
+                out.add((r, c))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_polyline_supercover_is_every_point_the_segments_touch_in_order(seed):
+    rng = np.random.default_rng(seed)
+    wps = rng.integers(0, 30, size=(int(rng.integers(2, 6)), 2))
+    wps[1] = wps[0] + 7  # one exact 45-degree segment: corner crossings at every step
+    pts = polyline_supercover(wps)
+    expected = set().union(*(touched_exactly(tuple(a), tuple(b)) for a, b in zip(wps[:-1], wps[1:])))
+    assert {tuple(p) for p in pts.tolist()} == expected
+    assert tuple(pts[0]) == tuple(wps[0]) and tuple(pts[-1]) == tuple(wps[-1])
+    assert np.abs(np.diff(pts, axis=0)).max() <= 1  # a walk: each point next to the one before

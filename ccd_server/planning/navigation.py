@@ -47,7 +47,7 @@ from wsn_common.config import ScenarioConfig
 from wsn_common.discs import dilate_disc, disc_offsets
 from wsn_common.errors import PlanningError
 from wsn_common.geometry import Grid
-from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, path_cost, rc_to_xy, xy_to_rc
+from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, path_cost, polyline_supercover, rc_to_xy, xy_to_rc
 from wsn_common.protocol import (FleetRobot, Goal, NoPathDetail, PathMsg, PlanReason, Pose, RobotDescription,
                                  RobotPhase)
 from wsn_common.regions import DirtyRegion
@@ -90,8 +90,9 @@ class RobotTrack:
     cost: CostField | None = None
     planner: IncrementalPlanner | None = None
     plan: Plan | NoPath | None = None
-    plan_path: np.ndarray | None = None  # raster path of the plan last published
-    corridor: "Corridor | None" = None   # the points near that path
+    plan_path: np.ndarray | None = None  # raster path of the plan last published (its cost)
+    drive_path: np.ndarray | None = None  # the raster points its waypoints' segments cross (its way)
+    corridor: "Corridor | None" = None   # the points near its way
     plan_id: int = 0
     dirty: bool = False
     touched_corridor: bool = False
@@ -171,7 +172,7 @@ class Navigator:
         tr.phase = RobotPhase.MOVING
         self._plan_afresh(tr)
         tr.plan = None
-        tr.plan_path = None
+        tr.plan_path = tr.drive_path = None
         tr.corridor = None
         tr.dirty = tr.new_goal = True
         self._others_changed(tr)
@@ -218,7 +219,7 @@ class Navigator:
             return None
         tr.last_heard_t = now
         tr.goal_xy = tr.planner = tr.cost = tr.plan = None
-        tr.plan_path = tr.corridor = None
+        tr.plan_path = tr.drive_path = tr.corridor = None
         tr.blocked_by = ()
         self._set_phase(tr, RobotPhase.JOINED)
         return self._issue(tr, now, PLAN, map_version=map_version, waypoints=[], cost=NO_PATH_COST,
@@ -252,12 +253,12 @@ class Navigator:
 
     def off_plan(self, tr: RobotTrack) -> bool:
         """Whether the robot stands farther than half its radius (at least two raster points)
-        from its plan's raster path: it left it (a retreat), and the straight line back to it
+        from its way (``drive_path``): it left it (a retreat), and the straight line back to it
         may cross an obstacle."""
-        if tr.pose is None or tr.plan_path is None or len(tr.plan_path) == 0:
+        if tr.pose is None or tr.drive_path is None or len(tr.drive_path) == 0:
             return False
         r, c = self.grid.point_index(tr.pose.x, tr.pose.y)
-        d_pts = float(np.hypot(tr.plan_path[:, 0] - r, tr.plan_path[:, 1] - c).min())
+        d_pts = float(np.hypot(tr.drive_path[:, 0] - r, tr.drive_path[:, 1] - c).min())
         return d_pts * self.grid.resolution_m > max(0.5 * tr.radius_m, 2 * self.grid.resolution_m)
 
     def avoid_robots(self, tr: RobotTrack, robot_ids: list[str], now: float) -> None:
@@ -536,15 +537,16 @@ class Navigator:
         return out
 
     def _path_hit(self, tr: RobotTrack) -> bool:
-        """A change touched the corridor of the robot's plan and what is left of the plan now
+        """A change touched the corridor of the robot's plan and what is left of its way (the
+        points its waypoints' segments cross, not the raster path they were cut from) now
         crosses a lethal point (an obstacle on it): replan at once, not at the rate bound. A
         change beside the plan (the darkness a moving robot leaves behind it, a shelf's echo)
         can only make another path cheaper, which the next bounded replan finds."""
         if not tr.touched_corridor:
             return False
-        if tr.plan_path is None or tr.cost is None or tr.pose is None:
+        if tr.drive_path is None or tr.cost is None or tr.pose is None:
             return True
-        rest = _remaining(tr.plan_path, xy_to_rc(self.grid, tr.pose.x, tr.pose.y))
+        rest = _remaining(tr.drive_path, xy_to_rc(self.grid, tr.pose.x, tr.pose.y))
         return bool(tr.cost.lethal[rest[:, 0], rest[:, 1]].any())
 
     def _reexamine_no_path(self, tr: RobotTrack, now: float) -> None:
@@ -565,18 +567,23 @@ class Navigator:
         tr.last_plan_t = now
         tr.dirty = False
         old_path = tr.plan_path
+        way = _remaining(tr.drive_path, start)  # what the robot drives from here on
         touched, tr.touched_corridor = tr.touched_corridor, False
         reason: PlanReason | None = None
         if tr.new_goal:
             reason = PlanReason.NEW_GOAL
         elif isinstance(new, NoPath):
-            if isinstance(tr.plan, Plan) and not self._really_blocked(tr, _remaining(old_path, start)):
+            if isinstance(tr.plan, Plan) and not self._really_blocked(tr, way):
                 reason = None  # a flicker (e.g. at the goal's edge): keep driving the current plan
             elif not (isinstance(tr.plan, NoPath) and tr.plan.reason == new.reason):
                 reason = PlanReason.NO_PATH
         elif not isinstance(tr.plan, Plan):
             reason = PlanReason.MAP_CHANGED
+        elif self._really_blocked(tr, way):
+            reason = PlanReason.MAP_CHANGED  # an obstacle on its way
         else:
+            # the plan's cost is its raster path's (what the new one is priced by: the
+            # segments' points are 4-connected and would overprice it)
             remaining = _remaining(old_path, start)
             old_cost = path_cost(remaining, cost.weight, cost.lethal, self.grid.resolution_m)
             if not np.isfinite(old_cost) and not self._really_blocked(tr, remaining):
@@ -600,10 +607,11 @@ class Navigator:
         self._set_phase(tr, RobotPhase.NO_PATH if isinstance(new, NoPath) else RobotPhase.MOVING)
         if isinstance(new, Plan):
             tr.plan_path = new.path_rc
-            tr.corridor = Corridor.around(new.path_rc, self.corridor_pts + tr.radius_m / self.grid.resolution_m,
+            tr.drive_path = polyline_supercover(new.waypoints_rc)
+            tr.corridor = Corridor.around(tr.drive_path, self.corridor_pts + tr.radius_m / self.grid.resolution_m,
                                           self.grid.shape)
         else:
-            tr.plan_path = None
+            tr.plan_path = tr.drive_path = None
             tr.corridor = None
         return self._message(tr, reason, now, map_version)
 

@@ -23,7 +23,7 @@ from ccd_server.planning.costmap import CostField
 from ccd_server.planning.footprint_layer import FootprintLayer
 from ccd_server.mapping.fuzzy_map import FuzzyMap
 from wsn_common.geometry import Grid, build_sensor_array
-from wsn_common.gridsearch import IncrementalPlanner, Plan
+from wsn_common.gridsearch import IncrementalPlanner, Plan, polyline_supercover
 from wsn_common.gridsearch.edges import path_cost
 from wsn_common.regions import DirtyRegion
 
@@ -67,6 +67,7 @@ def compile_kernels(cfg: ScenarioConfig) -> None:
     if not (isinstance(first, Plan) and isinstance(second, Plan)):
         raise RuntimeError(f"kernel warm-up did not plan: {first}, {second}")
     path_cost(first.path_rc, cost.weight, np.zeros(grid.shape, dtype=bool), grid.resolution_m)  # a kept plan's cost
+    polyline_supercover(second.waypoints_rc)  # a plan's way
     _cost_layers_and_tiles(cfg, grid, blocked, radius)
     _fleet(cfg, grid, free.astype(bool), radius)
 

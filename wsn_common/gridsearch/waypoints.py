@@ -143,6 +143,60 @@ def waypoints(path_rc: np.ndarray, weight: np.ndarray, lethal: np.ndarray, resol
     return path_rc[keep]
 
 
+@njit(cache=True)
+def _polyline_supercover(wp_rc):
+    """The walk of ``_segment`` along every segment of ``wp_rc``, each point once per visit."""
+    n = len(wp_rc)
+    bound = 1
+    for i in range(1, n):
+        bound += 2 * (abs(wp_rc[i, 0] - wp_rc[i - 1, 0]) + abs(wp_rc[i, 1] - wp_rc[i - 1, 1]))
+    out = np.empty((bound, 2), dtype=np.int64)
+    out[0, 0] = wp_rc[0, 0]
+    out[0, 1] = wp_rc[0, 1]
+    m = 1
+    for i in range(1, n):
+        r = wp_rc[i - 1, 0]
+        c = wp_rc[i - 1, 1]
+        nr = abs(wp_rc[i, 0] - r)
+        nc = abs(wp_rc[i, 1] - c)
+        sr = 1 if wp_rc[i, 0] > r else -1
+        sc = 1 if wp_rc[i, 1] > c else -1
+        ir = 0
+        ic = 0
+        while ir < nr or ic < nc:
+            dec = (1 + 2 * ic) * nr - (1 + 2 * ir) * nc
+            if dec == 0:  # exactly through a corner: both side points are touched
+                out[m, 0] = r + sr
+                out[m, 1] = c
+                out[m + 1, 0] = r
+                out[m + 1, 1] = c + sc
+                m += 2
+                r += sr
+                c += sc
+                ir += 1
+                ic += 1
+            elif dec < 0:
+                c += sc
+                ic += 1
+            else:
+                r += sr
+                ir += 1
+            out[m, 0] = r
+            out[m, 1] = c
+            m += 1
+    return out[:m].copy()
+
+
+def polyline_supercover(waypoints_rc: np.ndarray) -> np.ndarray:
+    """Every raster point the straight segments between consecutive waypoints touch, in order
+    from the first waypoint: what a robot steering between the waypoints drives over, which can
+    lie metres from the raster path they were cut from (a long segment at a slant replaces a
+    diagonal run and a straight run). The waypoint rule kept each segment clear of lethal points
+    (both side points of an exact corner crossing included); an obstacle that appears later is
+    on the robot's way exactly when it is on these points. (k, 2) int64."""
+    return _polyline_supercover(np.ascontiguousarray(np.asarray(waypoints_rc).reshape(-1, 2), dtype=np.int64))
+
+
 def make_plan(path_rc, cost, expanded, w, lethal, cols, off, res, tol) -> Plan:
     """Waypoints (``w``, ``lethal`` flat, point (r, c) at ``(r + off) * cols + c + off``) and the Plan."""
     keep = _waypoints(path_rc, w, lethal, cols, off, res, tol)
