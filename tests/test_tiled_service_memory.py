@@ -31,8 +31,8 @@ KEYS = Keys()
 class TiledCcd:
     """A coordinator, a worker per tile and a played node whose readings follow the tiling."""
 
-    def __init__(self, network: MemoryNetwork, spec: str = "2x1") -> None:
-        self.cfg = small_cfg()
+    def __init__(self, network: MemoryNetwork, spec: str = "2x1", ccd: dict | None = None) -> None:
+        self.cfg = small_cfg(ccd=ccd or {})
         self.network = network
         self.grid = Grid.from_config(self.cfg.area)
         self.layout = TileLayout.of(self.grid, spec)
@@ -212,3 +212,50 @@ async def test_a_snapshot_reply_after_the_workers_death_does_not_refill_its_tile
     release.set()
     assert await loop.run_in_executor(None, replied.wait, 5.0)
     await stays(lambda: tile_indeterminate(h, "r0c1"), what="the tile is indeterminate")
+
+
+@pytest.mark.parametrize("join_s, passes", [(0.0, 2), (0.1, 1)])
+async def test_the_tiles_updates_of_one_round_reach_the_navigation_in_one_pass_with_a_join(join_s, passes):
+    """ccd.map_join_s: the coordinator waits that long after a change that follows a quiet
+    interval, so the two workers' updates of one node round are one notification (one
+    navigation pass), not two; without it each tile's update is told apart."""
+    network = MemoryNetwork()
+    h = TiledCcd(network, ccd={"map_join_s": join_s, "map_notify_interval_s": 0.0})
+    await h.start()
+    try:
+        h.rounds(3)  # fill the windows
+        await asyncio.sleep(0.3)
+        told: list = []
+        h.ccd.map_listeners.append(told.append)
+        h.rounds(1, range_m=0.05)  # one round, readings for both tiles, sent at once
+        await asyncio.sleep(0.4)
+        left, right = (h.layout.tile(t).region for t in ("r0c0", "r0c1"))
+        assert len(told) == passes, told
+        both = told[0].union(told[-1]) if passes == 2 else told[0]
+        assert both.col0 < left.col1 and both.col1 > right.col0  # the change in both tiles was told
+    finally:
+        await h.stop()
+        network.close()
+
+
+@pytest.mark.parametrize("burst, at_once", [(1, 1), (2, 2)])
+async def test_a_worker_sends_a_burst_of_updates_at_once_then_keeps_the_interval(burst, at_once):
+    """ccd.tile_publish_burst: two rounds that come within one publish interval both go out at
+    once with a burst of 2 (a token bucket); with 1 the second waits for the interval."""
+    network = MemoryNetwork()
+    h = TiledCcd(network, ccd={"tile_publish_interval_s": 0.5, "tile_publish_burst": burst})
+    await h.start()
+    try:
+        h.rounds(3)
+        await asyncio.sleep(1.2)  # the windows filled, their updates sent, the bucket full again
+        sums = await captured_sums(h, "r0c0")
+        h.rounds(1, range_m=0.05)
+        await asyncio.sleep(0.05)
+        h.rounds(1, range_m=0.08)
+        await asyncio.sleep(0.2)  # well within the interval
+        assert len(sums) == at_once
+        await asyncio.sleep(0.6)  # the interval passed: whatever waited has gone out
+        assert len(sums) == 2
+    finally:
+        await h.stop()
+        network.close()

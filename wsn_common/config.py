@@ -401,6 +401,10 @@ class CcdConfig(_Model):
     worker_restarts: int = Field(3, ge=0, description="a tiled CCD restarts a dead worker this often")
     tile_publish_interval_s: float = Field(
         0.02, gt=0, description="a tile worker sends its changed sums to the coordinator this often")
+    tile_publish_burst: int = Field(
+        1, ge=1, description="a tile worker may send this many updates at once, the interval bounding "
+                             "their long-run rate (a token bucket): two nodes' rounds that fall within one "
+                             "interval then both go out at once (1: a plain interval)")
     tiling_repeat_s: float = Field(1.0, gt=0, description="the routing announcement (ccd/tiling) is repeated this often")
     query_reply_timeout_s: float = Field(
         5.0, gt=0, description="a queryable waits this long for the event loop to compute its reply")
@@ -408,6 +412,9 @@ class CcdConfig(_Model):
         200_000, ge=1, description="a hard bound on queued reading samples (readings: max_pending_readings)")
     max_readings_per_step: int = Field(50_000, ge=1, description="readings applied per event-loop step")
     nav_tick_s: float = Field(0.01, gt=0, description="the navigation loop's period")
+    slow_pass_log_s: float = Field(
+        0.05, gt=0, description="a navigation pass longer than this is logged with where its time went "
+                                "(map sync and cost fields, searches by kind, fleet dispatch)")
     worker_watch_interval_s: float = Field(
         0.5, gt=0, description="how often the tiled CCD checks its workers (and a worker its parent)")
     worker_stop_grace_s: float = Field(5.0, gt=0, description="a worker that has not exited this long after SIGTERM is killed")
@@ -451,6 +458,11 @@ class CcdConfig(_Model):
         0.05, ge=0, description="map changes reach the navigation at most this often (accumulated in "
                                 "between): a flood of small steps costs it no more than the nodes' "
                                 "normal rate does")
+    map_join_s: float = Field(
+        0.0, ge=0, description="a tiled CCD tells the navigation of a change that follows a quiet "
+                               "interval this much later, so the tiles' updates of one node round reach "
+                               "it in one pass (0: at once; the second tile's then waited for "
+                               "map_notify_interval_s)")
     status_fresh_wait_s: float = Field(
         0.01, gt=0, description="a ccd/status query waits this long for a fresh reply from the loop, "
                                 "then gets the latest snapshot (at most status_refresh_s old while "

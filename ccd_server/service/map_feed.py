@@ -130,18 +130,21 @@ class MapFeed:
         nothing queued behind it (nothing to join it with; waiting would only delay a reroute).
         ``step_follows``: another step of readings is scheduled and will call this again, so no
         timer is set; the first step to end after the interval tells the listeners, before the
-        next step starts (a timer would fire behind that step and hold the pass for its length)."""
+        next step starts (a timer would fire behind that step and hold the pass for its length).
+        ``ccd.map_join_s`` > 0 delays a change after a quiet interval by that much, to join the
+        other tiles' updates of the same node round (the tiled coordinator's setting)."""
         if not dirty.is_empty:
             self._pending_update = self._pending_update.union(dirty)
             self._pending_listen = self._pending_listen.union(dirty)
         if self._pending_listen.is_empty:
             return
-        wait = self._listen_at + self.cfg.ccd.map_notify_interval_s - time.monotonic()
-        if urgent or wait <= 0 or self._loop is None:
+        ccd = self.cfg.ccd
+        wait = self._listen_at + ccd.map_notify_interval_s - time.monotonic()
+        if urgent or self._loop is None or (wait <= 0 and ccd.map_join_s <= 0):
             self._notify_listeners()
         elif not self._listen_scheduled and not step_follows:
             self._listen_scheduled = True
-            self._loop.call_later(wait, self._notify_listeners)
+            self._loop.call_later(max(wait, ccd.map_join_s), self._notify_listeners)
 
     def _listeners_owed(self) -> bool:
         """A change is waiting for the listeners and ``ccd.map_notify_interval_s`` has passed

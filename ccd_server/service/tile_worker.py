@@ -4,7 +4,7 @@
 worker takes readings from ``tiles/{tile}/readings/*``, sends the fixed-point sums of the points
 that changed since its previous update on ``ccd/tiles/{tile}/sums`` (``tile_update``: exact
 values, a chain of deltas after one full update) and its counters on ``ccd/tiles/{tile}/status``
-at most every ``ccd.tile_publish_interval_s`` (a change after a quiet interval at once), answers both keys as queryables (the sums key with a full
+at most every ``ccd.tile_publish_interval_s`` on average (a change after a quiet interval at once), answers both keys as queryables (the sums key with a full
 update of what it last sent: the coordinator's snapshot on a worker's start or after a gap), learns the robots from the
 coordinator's ``ccd/robot_discs``, and declares its liveliness token last, so whoever sees it
 can already ask.
@@ -27,6 +27,7 @@ from wsn_common.io.transport import Transport
 from wsn_common.io.wakeup import Wakeup
 from ccd_server.mapping.tile_update import changed_points, nonzero_points
 from wsn_common.tile_updates import TileUpdate, encode_tile_update
+from wsn_common.token_bucket import TokenBucket
 from wsn_common.protocol import RobotDiscs
 from wsn_common.regions import DirtyRegion
 from wsn_common.tiling import Tile
@@ -84,10 +85,13 @@ class TileWorkerService(MapCoreFeed):
 
     async def _publish_sums_loop(self) -> None:
         """The sums that changed (``tile_update``) and the worker's status, at most every
-        ``ccd.tile_publish_interval_s``: a change that comes after a quiet interval goes out at
-        once instead of at the next tick (every reroute waited half an interval for it), and the
-        status at least every two intervals. The first round is a full update of the whole tile."""
-        period = self.cfg.ccd.tile_publish_interval_s
+        ``ccd.tile_publish_interval_s`` on average (``ccd.tile_publish_burst`` of them at once:
+        ``TokenBucket``): a change that comes after a quiet interval goes out at once instead of
+        at the next tick (every reroute waited half an interval for it), and the status at least
+        every two intervals. The first round is a full update of the whole tile."""
+        ccd = self.cfg.ccd
+        period = ccd.tile_publish_interval_s
+        budget = TokenBucket(period, ccd.tile_publish_burst, time.monotonic())
         self._pending_update = DirtyRegion.full(self.core.map.shape)
         while True:
             region, self._pending_update = self._pending_update, DirtyRegion.none()
@@ -95,8 +99,9 @@ class TileWorkerService(MapCoreFeed):
                 payload = self._update_bytes(region)
                 if payload is not None:
                     self._update_pub.put(payload)
+                    budget.spend(time.monotonic())
             self._status_pub.put(self._status_bytes())
-            await asyncio.sleep(period)  # the bound
+            await asyncio.sleep(budget.wait_s(time.monotonic()))  # the bound
             if self._pending_update.is_empty:  # quiet: wait for a change, or the next status
                 self._change.clear()
                 await self._change.wait(period)
