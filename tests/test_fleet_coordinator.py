@@ -416,3 +416,21 @@ def test_first_deadlock_puts_the_waiter_ahead() -> None:
     assert (k - 1) * CFG.step_s == pytest.approx(CFG.deadlock_after_s, abs=CFG.step_s + 1e-9)
     assert coord.order == ["b", "a"]
     assert coord.stats.deadlocks_resolved == 0  # nobody has moved yet
+
+
+def test_vet_lets_a_reroute_go_between_rounds_only_when_it_is_clear_of_every_schedule():
+    """FleetCoordinator.vet: a new path checked against the last round's schedules of all the
+    others (moved on to now) goes at once when it needs no wait; one that would meet another
+    robot's schedule, a robot the round did not schedule, or a stale round is left to a round."""
+    fc = FleetCoordinator(CFG)
+    a = FleetMember("a", (1.0, 1.0), R, SPEED, np.array([[1.0, 1.0], [3.0, 1.0]]), 0.0)
+    b = FleetMember("b", (2.0, 2.0), R, SPEED, np.array([[2.0, 2.0], [2.0, 3.0]]), 1.0)  # drives away north
+    fc.coordinate([a, b], 10.0)
+    t = 10.0 + 0.5 * CFG.step_s
+    away = FleetMember("a", a.xy, R, SPEED, np.array([[1.0, 1.0], [1.0, 0.2]]), 0.0)  # south, clear of b
+    c = fc.vet(away, ["a", "b"], t)
+    assert c is not None and c.instruction == Instruction.GO and c.final and fc.stats.vetted == 1
+    across = FleetMember("a", a.xy, R, SPEED, np.array([[1.0, 1.0], [2.0, 2.2], [2.0, 3.0]]), 0.0)  # to b's goal
+    assert fc.vet(across, ["a", "b"], t) is None
+    assert fc.vet(away, ["a", "b", "newcomer"], t) is None  # not in the round's schedules
+    assert fc.vet(away, ["a", "b"], 10.0 + 1.5 * CFG.step_s) is None  # the round is a step old

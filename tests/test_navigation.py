@@ -440,3 +440,66 @@ def test_an_obstacle_on_the_waypoint_segments_but_off_the_raster_path_is_a_rerou
     w = np.asarray(msg.waypoints)
     seg = np.concatenate([w[i] + t * (w[i + 1] - w[i]) for i in range(len(w) - 1)])
     assert np.hypot(seg[:, None, 0] - X[bad][None, :], seg[:, None, 1] - Y[bad][None, :]).min() > RADIUS
+
+
+def test_the_lethal_edge_flickering_beside_the_way_starts_no_search_before_the_rate_bound():
+    """A plan hugs the lethal zone; noise that makes its edge lethal on the way, where the
+    robot's footprint shrunk by one point still meets no S below safe_threshold -
+    block_hysteresis, is no reroute: no search until the rate bound (ten robots a pass were
+    searched for nothing in the warehouse)."""
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    only(nav.due(0.0, 1))
+    tr = nav.robots["a"]
+    S, U = free_map()
+    way = tr.drive_path
+    row = int(np.bincount(way[:, 0]).argmax())  # the straight way's raster row
+    edge = np.zeros(GRID.shape, dtype=bool)
+    edge[row - int(RADIUS / RES), 28:31] = True  # within the footprint's rim, above the way
+    S[edge] = CFG.planner.safe_threshold - 0.5 * CFG.planner.block_hysteresis  # unsafe, not clearly
+    change_map(nav, S, U)
+    assert tr.cost.lethal[way[:, 0], way[:, 1]].any()  # the way crosses a lethal point now
+    assert nav.due(0.5 * STEP_S, 2) == [] and tr.last_plan_t == 0.0  # no search, no plan
+    S[row - int(RADIUS / RES) + 1, 28:31] = 0.0  # clearly unsafe within the shrunk footprint: at once
+    change_map(nav, S, U)
+    assert only(nav.due(0.6 * STEP_S, 3)).reason == PlanReason.MAP_CHANGED
+
+
+def test_a_lone_reroute_goes_out_before_the_fleet_round_and_the_round_follows_next_pass():
+    """With fleet coordination on, a pass whose one new plan is a reroute sends it when the last
+    round's schedules allow it (FleetCoordinator.vet), without a round; the next pass runs it."""
+    nav = navigator()
+    nav.set_pose("b", Pose(x=0.2, y=0.9, stamp=0.0), now=0.0)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    nav.set_goal("b", Goal(x=0.5, y=0.9), now=0.0)  # a short way along the top edge
+    nav.due(0.0, 1)
+    fleet = nav.traffic.coordinator
+    rounds = fleet.stats.rounds
+    S, U = free_map()
+    S[box(0.6, 0.45, 0.7, 0.55)] = 0.0  # across a's straight plan, far from b
+    change_map(nav, S, U)
+    t = 0.5 * CFG.fleet.step_s
+    msg = dict(nav.due(t, 2))["a"]
+    assert msg.reason == PlanReason.MAP_CHANGED and msg.final
+    assert fleet.stats.vetted == 1 and fleet.stats.rounds == rounds  # sent without a round
+    nav.due(t + 0.001, 2)
+    assert fleet.stats.rounds == rounds + 1  # the round, in the next pass
+
+
+def test_the_darkness_under_another_moving_robot_is_no_obstacle_on_the_way_but_beside_it_is():
+    """With fleet coordination, a robot driving across another one's way is in its schedule,
+    not its map: the dark map under that robot's body (the sensors cannot see under it) does not
+    block the way (no reroute in every pass), while an obstacle just outside the body does."""
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    nav.set_pose("b", Pose(x=0.75, y=0.5, stamp=0.0), now=0.0)  # on a's way, driving north
+    nav.set_goal("b", Goal(x=0.75, y=0.9), now=0.0)
+    nav.due(0.0, 1)
+    S, U = free_map()
+    dark = np.hypot(X - 0.75, Y - 0.5) <= RADIUS  # under b's body
+    S[dark] = 0.0
+    change_map(nav, S, U)
+    assert "a" not in dict(nav.due(0.5 * STEP_S, 2))
+    S[box(0.97, 0.47, 1.0, 0.53)] = 0.0  # an obstacle on a's way, clear of b's body
+    change_map(nav, S, U)
+    assert dict(nav.due(0.6 * STEP_S, 3))["a"].reason == PlanReason.MAP_CHANGED

@@ -26,6 +26,12 @@ velocity decomposition, Kant & Zucker 1986; Open-RMF's traffic schedule):
 5. A robot reserved with precedence that has reached its retreat is released at the end of the
    round when its own path, tuned against *all* the other schedules of the round, is clear
    (pairwise clearance is symmetric, so nobody else has to change).
+Between rounds, ``vet`` checks one robot's new path (a reroute around an obstacle) against the
+last round's schedules of all the others, moved on to now: when it can drive the path without
+waiting it may go at once (pairwise clearance against every other schedule, lower priorities
+included, keeps the joint schedule conflict-free), and the next round re-plans it in its place.
+A reroute thus does not wait for a whole round (10-40 ms for 20 robots on a busy machine).
+
 6. Deadlocks: a robot that WAITs (or is held) without progress (moving < 1 cm) for
    ``deadlock_after_s`` while none of the robots it waits for progresses, directly or through
    the robots they wait for, is deadlocked: it is put ahead of its blockers in the order, or, if
@@ -101,6 +107,8 @@ class FleetCoordinator:
         """The priority order of the robots that had a path (first = planned first)."""
         self.reservations: dict[str, np.ndarray] = {}
         """Each robot's schedule (H+1, 2) of the last round."""
+        self.reserved_at_s = -1e18  # now_s of the last round (its schedules' t = 0)
+        self._radii: dict[str, float] = {}  # the last round's members' radii
         self._tracks: dict[str, _Track] = {}
         self._rng = np.random.default_rng(cfg.seed)
         self._tried: dict[frozenset[str], int] = {}
@@ -141,11 +149,40 @@ class FleetCoordinator:
         self.stats.infeasible += len(held)
         self._detect_deadlocks(by_id, out, now_s)
         self.reservations = {rid: c.schedule_xy for rid, c in out.items()}
+        self.reserved_at_s = now_s
+        self._radii = {rid: m.radius_m for rid, m in by_id.items()}
         self.stats.rounds += 1
         self.stats.waits += sum(c.instruction == Instruction.WAIT for c in out.values())
         self.stats.yields += sum(c.instruction == Instruction.YIELD for c in out.values())
         self.stats.last_round_ms = (time.perf_counter() - t0) * 1e3
         return out
+
+    def vet(self, member: FleetMember, robot_ids: Sequence[str], now_s: float) -> Clearance | None:
+        """Between rounds (module docstring): GO to its goal for ``member``'s new path when it
+        can drive it without waiting against the last round's schedules of the others, moved
+        on to ``now_s``; None when a round must decide (no schedules from the last
+        ``step_s``, a robot in ``robot_ids`` -- every robot known now -- that the round did not
+        schedule, a yielding robot, or a wait or conflict on the new path)."""
+        rid = member.robot_id
+        dt = now_s - self.reserved_at_s
+        tr = self._tracks.get(rid)
+        if (member.parked or member.path_xy is None or not 0.0 <= dt < self.cfg.step_s or tr is None
+                or tr.precedence or tr.retreat_target is not None or rid not in self.reservations
+                or any(o not in self.reservations for o in robot_ids)):
+            return None
+        u = dt / self.cfg.step_s
+        table = ReservationTable(self.n_steps, capacity=len(self.reservations))
+        for oid, sched in self.reservations.items():
+            if oid != rid:
+                later = np.vstack([sched[1:], sched[-1:]])
+                table.add(oid, sched + u * (later - sched), self._radii[oid])
+        prof = tune(working_path(member.xy, member.path_xy), member.radius_m, member.max_speed_mps,
+                    self.cfg.step_s, table, self.cfg.separation_margin_m)
+        if not prof.feasible or prof.waits:
+            return None
+        self.reservations[rid] = prof.xy  # until the next round (due at once) re-plans it
+        self.stats.vetted += 1
+        return Clearance(rid, Instruction.GO, prof.path_xy, True, (), prof.xy)
 
     def retreat_target(self, robot_id: str) -> tuple[float, float] | None:
         """Where a yielding robot is headed (None: it is not yielding)."""

@@ -82,6 +82,7 @@ class FleetStats:
     deadlocks_detected: int = 0
     deadlocks_resolved: int = 0
     infeasible: int = 0
+    vetted: int = 0  # reroutes let go between rounds (FleetCoordinator.vet)
     last_round_ms: float = 0.0
 
 

@@ -120,6 +120,18 @@ class RobotTrack:
         return self.phase in (RobotPhase.JOINED, RobotPhase.ARRIVED)
 
 
+@dataclass
+class PassWork:
+    """What one ``due()`` did and how long it took (wall clock, ms): the robots searched per
+    group (a group after one that sent a plan is not searched: 0) and the fleet's dispatch."""
+
+    reroutes: int = 0
+    new_goals: int = 0
+    repairs: int = 0
+    replan_ms: float = 0.0
+    fleet_ms: float = 0.0
+
+
 class Navigator:
     def __init__(self, cfg: ScenarioConfig, grid: Grid, ccd_epoch: str | None = None) -> None:
         """``ccd_epoch``: the CCD start's id that every plan carries (None: no id, tests)."""
@@ -131,6 +143,7 @@ class Navigator:
         self.robots: dict[str, RobotTrack] = {}
         self.corridor_pts = cfg.planner.corridor_m / grid.resolution_m
         self.no_path_rechecks = 0  # periodic fresh searches of no_path robots (_reexamine_no_path)
+        self.last_pass = PassWork()  # what the last due() did, for the service's slow-pass log
         self.traffic = Traffic(cfg, grid)
         self._layers: dict[float, FootprintLayer] = {}  # the map's part of the cost fields, by robot radius
 
@@ -431,7 +444,9 @@ class Navigator:
     def _really_blocked(self, tr: RobotTrack, path: np.ndarray) -> bool:
         """Hysteresis for keeping a plan: a lethal point of the current path blocks it only if
         the robot's footprint shrunk by one raster point there still meets S below
-        ``safe_threshold - block_hysteresis`` (outside its own body), or another robot."""
+        ``safe_threshold - block_hysteresis`` (outside its own body and, with fleet
+        coordination, outside the other moving robots' bodies: ``_under_movers``), or another
+        robot that is an obstacle in its map (parked, or routed around)."""
         cost = tr.cost
         assert cost is not None, "only a robot with a goal has a plan to keep"
         lethal_pts = path[cost.lethal[path[:, 0], path[:, 1]]]
@@ -448,7 +463,24 @@ class Navigator:
         s = self.S[pts[:, 0], pts[:, 1]]
         body = cost.body_mask[pts[:, 0], pts[:, 1]]
         pc = self.cfg.planner
-        return bool(np.any((s < pc.safe_threshold - pc.block_hysteresis) & ~body))
+        bad = (s < pc.safe_threshold - pc.block_hysteresis) & ~body
+        if bad.any() and self.cfg.fleet.enabled:
+            bad[bad] = ~self._under_movers(tr, pts[bad])
+        return bool(bad.any())
+
+    def _under_movers(self, tr: RobotTrack, pts_rc: np.ndarray) -> np.ndarray:
+        """Which raster points lie under another moving robot's body (its radius plus
+        ``planner.own_body_margin_m``). The sensors cannot see under a robot, so the map is dark
+        there; with fleet coordination that robot is in this one's schedule, not its map, and its
+        darkness is no obstacle on this one's way (else every robot whose way passes where
+        another one drives was rerouted in every pass: ten searches a pass in the warehouse)."""
+        under = np.zeros(len(pts_rc), dtype=bool)
+        x, y = self.grid.point_xy(pts_rc[:, 0], pts_rc[:, 1])
+        margin = self.cfg.planner.own_body_margin_m
+        for o in self.robots.values():
+            if o is not tr and o.pose is not None and not o.parked:
+                under |= np.hypot(x - o.pose.x, y - o.pose.y) <= o.radius_m + margin
+        return under
 
     # ---- outputs --------------------------------------------------------------------------------
     def _issue(self, tr: RobotTrack, now: float, kind: str, sent_path: np.ndarray | None = None,
@@ -515,17 +547,28 @@ class Navigator:
         # each group only in a pass the groups before it sent nothing in: a reroute goes out
         # first, a new goal's whole search (~20 ms on the warehouse's 500 x 500 raster) waits a
         # pass behind it, and the bounded repairs wait behind both
-        for group in (hit, new_goals, bounded[:pc.max_bounded_replans_per_pass]):
+        work = PassWork()
+        sent_by = ""  # the group whose searches made the fresh plans
+        t0 = time.perf_counter()
+        for name, group in (("reroutes", hit), ("new_goals", new_goals),
+                            ("repairs", bounded[:pc.max_bounded_replans_per_pass])):
             if fresh:
                 break
+            sent_by = name
+            setattr(work, name, len(group))
             for tr in group:
                 msg = self._replan(tr, now, map_version)
                 if msg is not None:
                     fresh[tr.robot_id] = msg
         for tr in self.robots.values():
             self._check_arrival(tr)
+        t1 = time.perf_counter()
+        work.replan_ms = (t1 - t0) * 1e3
         if self.cfg.fleet.enabled:
-            fresh = self.traffic.dispatch(self, fresh, now, map_version)
+            fresh = self.traffic.dispatch(self, fresh, now, map_version,
+                                          reroute=bool(fresh) and sent_by == "reroutes")
+            work.fleet_ms = (time.perf_counter() - t1) * 1e3
+        self.last_pass = work
         out = list(fresh.items())
         for tr in self.robots.values():
             if tr.robot_id in fresh:
@@ -547,7 +590,12 @@ class Navigator:
         if tr.drive_path is None or tr.cost is None or tr.pose is None:
             return True
         rest = _remaining(tr.drive_path, xy_to_rc(self.grid, tr.pose.x, tr.pose.y))
-        return bool(tr.cost.lethal[rest[:, 0], rest[:, 1]].any())
+        if not tr.cost.lethal[rest[:, 0], rest[:, 1]].any():
+            return False
+        # with the hysteresis a kept plan has (_really_blocked): the segments hug the lethal
+        # zone beside racks, and its edge flickering with the noise put ten robots a pass
+        # into a search that kept their plans
+        return self._really_blocked(tr, rest)
 
     def _reexamine_no_path(self, tr: RobotTrack, now: float) -> None:
         """``no_path`` is never sticky: besides every change of its costs (which marks it

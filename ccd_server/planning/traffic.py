@@ -8,7 +8,9 @@ deadlock resolution; docs/FLEET.md). This module is the glue between the two:
 
 - every ``fleet.step_s`` (and whenever a robot's own plan changed) it builds the coordinator's
   members from the tracks (a robot's remaining path, or none for a parked or stuck robot) and
-  takes the clearances back;
+  takes the clearances back; a pass whose one new plan is a reroute around an obstacle sends it
+  before the round when the last round's schedules let it drive on without waiting
+  (``FleetCoordinator.vet``), and the round follows in the next pass;
 - it turns a clearance into a message only when the robot must change what it drives: its own
   plan again (``map_changed``) once nothing holds it, a hold point (``wait``) or a retreat
   (``yield``) with ``final`` False; a hold point is re-sent when it moves back (at once) or
@@ -64,6 +66,7 @@ class Traffic:
         self.grid = grid
         self.coordinator = FleetCoordinator(cfg.fleet)
         self.last_round_t = -1e18
+        self._round_owed = False  # a reroute went out between rounds: the next pass runs one
         self.clearances: dict[str, Clearance] = {}
         self.guard_cuts = 0  # plans the separation guard cut short
         self.holds_sent = 0
@@ -73,32 +76,54 @@ class Traffic:
         self.coordinator.forget(robot_id)
         self.clearances.pop(robot_id, None)
 
+    def _member(self, nav: Navigator, tr: RobotTrack) -> FleetMember:
+        """A robot with a pose as the coordinator sees it: where it is and what is left of its
+        own plan (none when parked, stuck, or off its plan: then it is marked for a repair)."""
+        assert tr.pose is not None, "only a robot with a pose is a fleet member"
+        xy = (float(tr.pose.x), float(tr.pose.y))
+        path = None
+        if nav.off_plan(tr):
+            tr.dirty = True  # replanned from where it stands at the next repair
+        elif not tr.parked and isinstance(tr.plan, Plan) and tr.goal_xy is not None:
+            pts = rc_to_xy(self.grid, tr.plan.waypoints_rc)
+            pts[-1] = tr.goal_xy
+            path = remaining_polyline(pts, xy)
+        return FleetMember(robot_id=tr.robot_id, xy=xy, radius_m=tr.radius_m,
+                           max_speed_mps=tr.max_speed_mps or self.cfg.robot.max_speed_mps,
+                           path_xy=path, priority_key=tr.goal_t)
+
     def _members(self, nav: Navigator) -> list[FleetMember]:
-        members = []
-        default_speed = self.cfg.robot.max_speed_mps
-        for tr in nav.robots.values():
-            if tr.pose is None:
-                continue
-            xy = (float(tr.pose.x), float(tr.pose.y))
-            path = None
-            if nav.off_plan(tr):
-                tr.dirty = True  # replanned from where it stands at the next repair
-            elif not tr.parked and isinstance(tr.plan, Plan) and tr.goal_xy is not None:
-                pts = rc_to_xy(self.grid, tr.plan.waypoints_rc)
-                pts[-1] = tr.goal_xy
-                path = remaining_polyline(pts, xy)
-            members.append(FleetMember(robot_id=tr.robot_id, xy=xy, radius_m=tr.radius_m,
-                                       max_speed_mps=tr.max_speed_mps or default_speed,
-                                       path_xy=path, priority_key=tr.goal_t))
-        return members
+        return [self._member(nav, tr) for tr in nav.robots.values() if tr.pose is not None]
+
+    def _vetted(self, nav: Navigator, fresh: dict[str, PathMsg], now: float) -> bool:
+        """A pass whose one new plan is a reroute: let it go between rounds when the last
+        round's schedules allow it (``FleetCoordinator.vet``); the next pass runs the round."""
+        (rid,) = fresh
+        tr = nav.robots[rid]
+        if tr.pose is None:
+            return False
+        c = self.coordinator.vet(self._member(nav, tr), [t.robot_id for t in nav.robots.values()
+                                                           if t.pose is not None], now)
+        if c is None:
+            return False
+        self.clearances[rid] = c
+        tr.blocked_by = ()
+        tr.waiting_since = None
+        tr.phase = RobotPhase.MOVING
+        return True
 
     def dispatch(self, nav: Navigator, fresh: dict[str, PathMsg], now: float,
-                 map_version: int) -> dict[str, PathMsg]:
+                 map_version: int, *, reroute: bool = False) -> dict[str, PathMsg]:
         """The messages to send this tick: ``fresh`` (the robots' own new plans) as the fleet
-        allows them, plus holds, yields and releases; every one guarded."""
+        allows them, plus holds, yields and releases; every one guarded. ``reroute``: ``fresh``
+        is robots' way around an obstacle; one of them may go before the round (``_vetted``)."""
         fc = self.cfg.fleet
-        if not fresh and now - self.last_round_t < fc.step_s:
+        if not fresh and not self._round_owed and now - self.last_round_t < fc.step_s:
             return fresh
+        if reroute and len(fresh) == 1 and self._vetted(nav, fresh, now):
+            self._round_owed = True  # the round re-plans it in its place, next pass
+            return {rid: self._guarded(nav, rid, msg, now, map_version) for rid, msg in fresh.items()}
+        self._round_owed = False
         self.last_round_t = now
         members = self._members(nav)
 

@@ -320,10 +320,17 @@ class NavService:
             self._publish_fleet(now)
             due = self.nav.due(now, self.maps.version)
             t_planned = time.time()
+            if t_planned - t_pass > self.cfg.ccd.slow_pass_log_s:
+                w = self.nav.last_pass
+                log.info("slow navigation pass: %.0f ms (map sync and cost fields %.0f ms; %d reroutes, %d new "
+                         "goals, %d repairs searched in %.0f ms; fleet dispatch %.0f ms)",
+                         (t_planned - t_pass) * 1e3, (t_synced - t_pass) * 1e3, w.reroutes, w.new_goals,
+                         w.repairs, w.replan_ms, w.fleet_ms)
             for rid, msg in due:
                 self._publisher(rid).put(msg.to_bytes())
                 if msg.reason != "refresh":
                     log.info("robot %s: plan %d (%s) %d waypoints cost %.3f; latency: map change at %.6f, "
-                             "pass at %.6f, synced %.6f, planned %.6f, published %.6f", rid, msg.plan_id,
-                             msg.reason, len(msg.waypoints), msg.cost, dirty_t if dirty_t is not None else -1.0,
-                             t_pass, t_synced, t_planned, time.time())
+                             "pass at %.6f, synced %.6f, planned %.6f, published %.6f (searches %.1f ms, "
+                             "fleet %.1f ms)", rid, msg.plan_id, msg.reason, len(msg.waypoints), msg.cost,
+                             dirty_t if dirty_t is not None else -1.0, t_pass, t_synced, t_planned, time.time(),
+                             self.nav.last_pass.replan_ms, self.nav.last_pass.fleet_ms)
