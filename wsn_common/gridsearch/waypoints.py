@@ -24,6 +24,19 @@ DEFAULT_COST_TOLERANCE: float = PlannerConfig.model_fields["waypoint_cost_tolera
 
 
 @njit(cache=True)
+def _walk_step(r, c, ir, ic, nr, nc, sr, sc):
+    """One step of the supercover walk from (r, c), ``ir``/``ic`` of ``nr``/``nc`` row/column
+    steps taken: (exact corner, next r, next c, ir, ic). Through an exact corner the side points
+    (r + sr, c) and (r, c + sc) are touched too, and the walk moves diagonally."""
+    dec = (1 + 2 * ic) * nr - (1 + 2 * ir) * nc
+    if dec == 0:
+        return True, r + sr, c + sc, ir + 1, ic + 1
+    if dec < 0:
+        return False, r, c + sc, ir, ic + 1
+    return False, r + sr, c, ir + 1, ic
+
+
+@njit(cache=True)
 def _segment(r0, c0, r1, c1, w, lethal, cols):
     """Supercover walk from point (r0, c0) to (r1, c1): (touches a lethal point, mean weight)."""
     nr = abs(r1 - r0)
@@ -39,24 +52,16 @@ def _segment(r0, c0, r1, c1, w, lethal, cols):
     ir = 0
     ic = 0
     while ir < nr or ic < nc:
-        dec = (1 + 2 * ic) * nr - (1 + 2 * ir) * nc
-        if dec == 0:  # exactly through a corner: both side points are touched
+        corner, r2, c2, ir, ic = _walk_step(r, c, ir, ic, nr, nc, sr, sc)
+        if corner:
             a = (r + sr) * cols + c
             b = r * cols + c + sc
             if lethal[a] or lethal[b]:
                 return True, 0.0
             total += w[a] + w[b]
             count += 2
-            r += sr
-            c += sc
-            ir += 1
-            ic += 1
-        elif dec < 0:
-            c += sc
-            ic += 1
-        else:
-            r += sr
-            ir += 1
+        r = r2
+        c = c2
         p = r * cols + c
         if lethal[p]:
             return True, 0.0
@@ -164,23 +169,15 @@ def _polyline_supercover(wp_rc):
         ir = 0
         ic = 0
         while ir < nr or ic < nc:
-            dec = (1 + 2 * ic) * nr - (1 + 2 * ir) * nc
-            if dec == 0:  # exactly through a corner: both side points are touched
+            corner, r2, c2, ir, ic = _walk_step(r, c, ir, ic, nr, nc, sr, sc)
+            if corner:
                 out[m, 0] = r + sr
                 out[m, 1] = c
                 out[m + 1, 0] = r
                 out[m + 1, 1] = c + sc
                 m += 2
-                r += sr
-                c += sc
-                ir += 1
-                ic += 1
-            elif dec < 0:
-                c += sc
-                ic += 1
-            else:
-                r += sr
-                ir += 1
+            r = r2
+            c = c2
             out[m, 0] = r
             out[m, 1] = c
             m += 1
