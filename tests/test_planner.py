@@ -6,6 +6,7 @@ Grids are written as the raster reads: row 0 is the TOP, column 0 the left; ``#`
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -31,17 +32,24 @@ def step_cost(a, b, w, res):
     return length * (w[a] + w[b]) / 2
 
 
-def supercover(a, b):
-    """Reference supercover: raster points whose unit square the segment a-b touches."""
+def touched_exactly(a, b):
+    """Raster points whose closed unit square the segment a-b meets, in exact arithmetic
+    (Liang-Barsky clipping on fractions: corner crossings count both side points)."""
     (r0, c0), (r1, c1) = a, b
-    n = 4 * max(abs(r1 - r0), abs(c1 - c0)) + 1
     out = set()
-    for t in np.linspace(0.0, 1.0, 64 * n):
-        r, c = r0 + t * (r1 - r0), c0 + t * (c1 - c0)
-        for rr in {math.floor(r + 0.5 - 1e-9), math.floor(r + 0.5 + 1e-9)}:
-            for cc in {math.floor(c + 0.5 - 1e-9), math.floor(c + 0.5 + 1e-9)}:
-                if abs(rr - r) <= 0.5 + 1e-9 and abs(cc - c) <= 0.5 + 1e-9:
-                    out.add((rr, cc))
+    for r in range(min(r0, r1) - 1, max(r0, r1) + 2):
+        for c in range(min(c0, c1) - 1, max(c0, c1) + 2):
+            lo, hi = Fraction(0), Fraction(1)
+            for p0, d, q in ((r0, r1 - r0, r), (c0, c1 - c0, c)):
+                a_, b_ = Fraction(2 * q - 1, 2) - p0, Fraction(2 * q + 1, 2) - p0  # t d within the square's side
+                if d == 0:
+                    if not a_ <= 0 <= b_:
+                        lo, hi = Fraction(1), Fraction(0)
+                    continue
+                t0, t1 = sorted((a_ / d, b_ / d))
+                lo, hi = max(lo, t0), min(hi, t1)
+            if lo <= hi:
+                out.add((r, c))
     return out
 
 
@@ -61,7 +69,7 @@ def check_plan(plan: Plan, w, lethal, start, goal, res):
     assert wp[0] == p[0] and wp[-1] == p[-1]
     assert all(x in p for x in wp)
     for a, b in zip(wp[:-1], wp[1:]):  # straight legs between waypoints never touch lethal
-        assert not any(lethal[q] for q in supercover(a, b))
+        assert not any(lethal[q] for q in touched_exactly(a, b))
 
 
 # ---- hand-made grids -------------------------------------------------------------------------
@@ -432,29 +440,6 @@ def test_waypoint_tolerance_is_a_parameter():
             np.testing.assert_array_equal(got.waypoints_rc, waypoints(got.path_rc, w, leth, 1.0, tol))
             answers.add(len(got.waypoints_rc))
     assert len(answers) > 1  # the tolerance made a difference on this field
-
-
-def touched_exactly(a, b):
-    """Raster points whose closed unit square the segment a-b meets, in exact arithmetic
-    (Liang-Barsky clipping on fractions: corner crossings count both side points)."""
-    from fractions import Fraction
-
-    (r0, c0), (r1, c1) = a, b
-    out = set()
-    for r in range(min(r0, r1) - 1, max(r0, r1) + 2):
-        for c in range(min(c0, c1) - 1, max(c0, c1) + 2):
-            lo, hi = Fraction(0), Fraction(1)
-            for p0, d, q in ((r0, r1 - r0, r), (c0, c1 - c0, c)):
-                a_, b_ = Fraction(2 * q - 1, 2) - p0, Fraction(2 * q + 1, 2) - p0  # p0 + t d in [a_, b_] + p0
-                if d == 0:
-                    if not a_ <= 0 <= b_:
-                        lo, hi = Fraction(1), Fraction(0)
-                    continue
-                t0, t1 = sorted((a_ / d, b_ / d))
-                lo, hi = max(lo, t0), min(hi, t1)
-            if lo <= hi:
-                out.add((r, c))
-    return out
 
 
 @pytest.mark.parametrize("seed", range(5))

@@ -167,7 +167,7 @@ class FleetCoordinator:
         dt = now_s - self.reserved_at_s
         tr = self._tracks.get(rid)
         if (member.parked or member.path_xy is None or not 0.0 <= dt < self.cfg.step_s or tr is None
-                or tr.precedence or tr.retreat_target is not None or rid not in self.reservations
+                or tr.precedence or tr.retreat_target is not None
                 or any(o not in self.reservations for o in robot_ids)):
             return None
         u = dt / self.cfg.step_s

@@ -99,9 +99,7 @@ class Traffic:
         """A pass whose one new plan is a reroute: let it go between rounds when the last
         round's schedules allow it (``FleetCoordinator.vet``); the next pass runs the round."""
         (rid,) = fresh
-        tr = nav.robots[rid]
-        if tr.pose is None:
-            return False
+        tr = nav.robots[rid]  # a new plan was searched from its pose
         c = self.coordinator.vet(self._member(nav, tr), [t.robot_id for t in nav.robots.values()
                                                            if t.pose is not None], now)
         if c is None:
