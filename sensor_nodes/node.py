@@ -469,7 +469,7 @@ class SensorNode:
         self._apply_bodies(self._bodies.expire(now))  # silent robots leave the world
         with self._world_lock:
             events = self.world.advance(t)
-            geometry = self.world.geometry()
+            geometry = self.world.geometry(robots=self._bodies.driven_on(now))
         for ev in events:
             msg = WorldEvent(node_id=self.node_id, obstacle_id=ev.obstacle_id, op=ev.op,
                              scenario_t=float(ev.t), stamp=now)

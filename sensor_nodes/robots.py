@@ -43,6 +43,7 @@ from enum import StrEnum
 
 from wsn_common.config import ScenarioConfig
 from wsn_common.protocol import FleetState
+from wsn_common.robot_motion import Motion, next_motion
 
 
 class RadiusSource(StrEnum):
@@ -98,6 +99,7 @@ class _Robot:
     newest_stamp: float = -math.inf  # newest pose stamp heard
     token_alive: bool = False
     revival_guard: float | None = None  # after a departure: poses stamped <= this are stale
+    motion: Motion | None = None  # its newest pose and velocity (robot clock)
 
 
 class RobotBodies:
@@ -110,10 +112,13 @@ class RobotBodies:
 
     MAX_ABSENT = 1024
 
-    def __init__(self, *, default_radius_m: float, max_radius_m: float, timeout_s: float) -> None:
+    def __init__(self, *, default_radius_m: float, max_radius_m: float, timeout_s: float,
+                 motion_horizon_s: float = 0.0, max_speed_mps: float = math.inf) -> None:
         self.default_radius_m = float(default_radius_m)
         self.max_radius_m = float(max_radius_m)
         self.timeout_s = float(timeout_s)
+        self.motion_horizon_s = float(motion_horizon_s)
+        self.max_speed_mps = float(max_speed_mps)
         self._robots: dict[str, _Robot] = {}
         self._live_ccds: set[str] = set()
         self._fleet_epoch: str | None = None
@@ -123,12 +128,25 @@ class RobotBodies:
     @classmethod
     def from_config(cls, cfg: ScenarioConfig) -> RobotBodies:
         return cls(default_radius_m=cfg.robot.radius_m, max_radius_m=cfg.ccd.max_robot_radius_m,
-                   timeout_s=cfg.ccd.robot_timeout_s)
+                   timeout_s=cfg.ccd.robot_timeout_s, motion_horizon_s=cfg.nodes.robot_motion_horizon_s,
+                   max_speed_mps=2.0 * cfg.robot.max_speed_mps)
 
     # ---- views --------------------------------------------------------------------------------
     def placed(self) -> dict[str, tuple[float, float, float]]:
         """The robots in the world, ``{id: (x_m, y_m, radius_m)}``."""
         return {rid: (r.x_m, r.y_m, r.radius_m) for rid, r in self._robots.items() if r.present}
+
+    def driven_on(self, t: float) -> dict[str, tuple[float, float, float]]:
+        """The robots in the world where they are at ``t`` (the robots' clock), ``{id: (x_m, y_m,
+        radius_m)}``: each carried on from its newest pose at the velocity of its last two, for at
+        most ``motion_horizon_s`` (``wsn_common.robot_motion``). A sonar pinging between two
+        poses sees the robot there, not where it last reported itself."""
+        out = {}
+        for rid, r in self._robots.items():
+            if r.present:
+                x, y = (r.x_m, r.y_m) if r.motion is None else r.motion.at(t, self.motion_horizon_s)
+                out[rid] = (x, y, r.radius_m)
+        return out
 
     def radius_of(self, robot_id: str) -> tuple[float, RadiusSource]:
         """The radius robot ``robot_id`` is (or would be) simulated with, and its rule."""
@@ -162,6 +180,8 @@ class RobotBodies:
                 return []  # a pose of the session that left
             rob.present, rob.revival_guard = True, None
         rob.x_m, rob.y_m = float(x_m), float(y_m)
+        rob.motion = next_motion(None if arrived else rob.motion, rob.x_m, rob.y_m, stamp,
+                                 max_gap_s=self.motion_horizon_s, max_speed_mps=self.max_speed_mps)
         rob.last_pose_t = now
         rob.newest_stamp = max(rob.newest_stamp, stamp)
         radius, source = self.radius_of(robot_id)

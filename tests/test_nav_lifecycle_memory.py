@@ -41,7 +41,8 @@ def pose(bus, rid, x, y):
 
 
 def discs(maps) -> np.ndarray:
-    return maps.core.robot_discs
+    """The echo filter's discs ``(x, y, radius)`` (their motion left out)."""
+    return maps.core.robot_discs[:, :3]
 
 
 async def test_join_declares_the_footprint_everywhere(ccd):

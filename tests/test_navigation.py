@@ -235,7 +235,7 @@ def test_another_robot_on_the_path_is_avoided():
     pts = path_xy(nav)
     assert np.hypot(pts[:, 0] - other[0], pts[:, 1] - other[1]).min() > 2 * RADIUS - 1e-9
     discs = nav.robot_discs()
-    np.testing.assert_allclose(discs, [[START[0], START[1], RADIUS], [other[0], other[1], RADIUS]])
+    np.testing.assert_allclose(discs[:, :3], [[START[0], START[1], RADIUS], [other[0], other[1], RADIUS]])
 
 
 def test_a_robot_known_before_the_goal_is_avoided_from_the_first_plan():
@@ -361,7 +361,7 @@ def test_silent_robots_expire_and_leave_the_other_plans():
     nav.set_pose("a", Pose(x=START[0], y=START[1], stamp=timeout), now=timeout)
     assert nav.expire(timeout + 0.01) == ["b"]
     assert set(nav.robots) == {"a"} and not nav.robots["a"].cost.others_mask.any()
-    assert nav.robot_discs().shape == (1, 3)
+    assert nav.robot_discs().shape == (1, 6)
 
 
 @pytest.mark.parametrize("pose,why", [

@@ -230,3 +230,31 @@ def test_declared_tells_the_taken_declaration(bodies):
     bodies.declare("r1", 0.08, new_session=True)
     bodies.declare("r1", 0.9)  # refused
     assert bodies.declared("r1") == 0.08
+
+
+def test_a_robot_drives_on_between_its_poses():
+    b = RobotBodies(default_radius_m=CONFIG_R, max_radius_m=CAP_R, timeout_s=TIMEOUT_S,
+                    motion_horizon_s=0.25, max_speed_mps=2.0)
+    b.pose("r1", 1.0, 1.0, stamp=10.0, now=10.0)
+    assert b.driven_on(10.04)["r1"][:2] == (1.0, 1.0)  # one pose: standing
+    b.pose("r1", 1.05, 1.0, stamp=10.05, now=10.05)
+    x, y, r = b.driven_on(10.09)["r1"]
+    assert x == pytest.approx(1.09) and y == 1.0 and r == CONFIG_R
+    assert b.driven_on(11.0)["r1"][0] == pytest.approx(1.3)  # at most the horizon on
+    assert b.placed()["r1"][:2] == (1.05, 1.0)  # where it said it is
+
+
+def test_without_a_horizon_a_robot_stands_at_its_pose(bodies):
+    bodies.pose("r1", 1.0, 1.0, stamp=10.0, now=10.0)
+    bodies.pose("r1", 1.05, 1.0, stamp=10.05, now=10.05)
+    assert bodies.driven_on(10.09)["r1"][:2] == (1.05, 1.0)
+
+
+def test_a_robot_that_comes_back_does_not_drive_on_from_its_old_session(bodies):
+    b = RobotBodies(default_radius_m=CONFIG_R, max_radius_m=CAP_R, timeout_s=TIMEOUT_S,
+                    motion_horizon_s=0.25, max_speed_mps=2.0)
+    b.pose("r1", 1.0, 1.0, stamp=10.0, now=10.0)
+    b.pose("r1", 1.05, 1.0, stamp=10.05, now=10.05)
+    b.left("r1")
+    b.pose("r1", 1.1, 1.0, stamp=10.1, now=10.1)  # a new arrival 50 ms on
+    assert b.driven_on(10.2)["r1"][:2] == (1.1, 1.0)

@@ -91,3 +91,27 @@ def test_the_echo_range_is_the_robot_s_expected_range_or_nan():
     two = np.array([[0.65, 0.5, 0.05], [0.66, 0.5, 0.05]])
     r2 = robot_echo_range(SENSORS, np.zeros(1, dtype=np.int64), np.array([0.105]), two, MARGIN)
     assert r2[0] == pytest.approx(0.10, abs=1e-9)
+
+
+def test_a_moving_disc_is_carried_to_each_reading_s_time():
+    """A robot reported 0.20 m from sensor 0 (near edge 0.15 m), driving at 1 m/s towards it:
+    0.1 s later its near edge is at 0.05 m. Carried to that reading's stamp the disc explains
+    the echo; standing at its pose it does not (0.1 m off, beyond the margin); a reading of the
+    pose's time is explained where the pose put it."""
+    disc = np.array([[0.70, 0.5, 0.05, -1.0, 0.0, 10.0]])
+    idx = np.zeros(2, dtype=np.int64)
+    ranges = np.array([0.05, 0.15])
+    stamps = np.array([10.1, 10.0])
+    assert robot_explained(SENSORS, idx, ranges, disc, MARGIN, stamps, 0.5).tolist() == [True, True]
+    assert robot_explained(SENSORS, idx, ranges, disc, MARGIN, stamps, 0.0).tolist() == [False, True]
+    assert robot_explained(SENSORS, idx, ranges, disc, MARGIN).tolist() == [False, True]  # no stamps: standing
+    r = robot_echo_range(SENSORS, idx, ranges, disc, MARGIN, stamps, 0.5)
+    assert r == pytest.approx([0.05, 0.15])
+
+
+def test_a_disc_is_carried_no_further_than_the_horizon():
+    disc = np.array([[0.70, 0.5, 0.05, -1.0, 0.0, 10.0]])
+    idx = np.zeros(1, dtype=np.int64)
+    # 1 s after the pose, at most 0.05 s of it: near edge at 0.15 m, not 0.0 m
+    assert robot_explained(SENSORS, idx, np.array([0.15]), disc, MARGIN, np.array([11.0]), 0.05).tolist() == [True]
+    assert robot_explained(SENSORS, idx, np.array([0.02]), disc, MARGIN, np.array([11.0]), 0.05).tolist() == [False]

@@ -359,6 +359,10 @@ class NodesConfig(_Model):
                              "often within restart_window_s (0: never)")
     restart_window_s: float = Field(
         60.0, gt=0, description="the window of the node processes' restart budget")
+    robot_motion_horizon_s: float = Field(
+        0.25, ge=0, le=5, description="a simulated robot drives on from its newest pose at the velocity of its "
+                                      "last two poses (at most this far apart), for at most this: a real robot "
+                                      "does not stand still between its poses (0: it stands at its pose)")
 
 
 class WirelessConfig(_Model):
@@ -394,6 +398,11 @@ class CcdConfig(_Model):
         10.0, ge=0, description="a robot's echoes may reach the map this long before its disc does (a busy "
                                 "coordinator relays discs late): a sonar window they dropped that long before "
                                 "is restored when the disc explains them")
+    robot_disc_horizon_s: float = Field(
+        0.5, ge=0, le=5, description="the echo filter carries a moving robot's disc from its newest pose to each "
+                                     "reading's time at the velocity of its last two poses (two poses at most "
+                                     "this far apart), by at most this (wsn_common/robot_motion.py; 0: discs "
+                                     "stand at their poses)")
     tiles: str | None = Field(
         None, pattern=r"^[1-9][0-9]*x[1-9][0-9]*$",
         description="COLSxROWS: shard the map over this many worker processes (run --tiles); "

@@ -438,10 +438,37 @@ class Tiling(Message):
 
 class RobotDiscs(Message):
     """``{prefix}/ccd/robot_discs``, tiled CCD coordinator -> its workers: the robots the map's
-    echo filter must know, ``[x, y, radius]`` in metres."""
+    echo filter must know, ``[x, y, radius]`` in metres. ``motions``, one per disc, is
+    ``[vx, vy, pose_stamp]``: the robot's velocity (m/s) at its newest pose and that pose's
+    stamp. The filter carries the disc to each reading's time (``wsn_common.robot_motion``).
+    Without it the discs stand still."""
 
     discs: list[tuple[float, float, float]]
+    motions: list[tuple[float, float, float]] | None = None
     stamp: float
+
+    @model_validator(mode="after")
+    def _one_motion_a_disc(self) -> "RobotDiscs":
+        if self.motions is not None and len(self.motions) != len(self.discs):
+            raise ValueError(f"{len(self.motions)} motions for {len(self.discs)} discs")
+        return self
+
+    @classmethod
+    def of(cls, discs: np.ndarray, stamp: float) -> "RobotDiscs":
+        """From ``(m, 3)`` or ``(m, 6)`` rows ``(x, y, radius[, vx, vy, pose_stamp])``."""
+        d = np.asarray(discs, dtype=np.float64)
+        moving = d.ndim == 2 and d.shape[1] == 6
+        d = d.reshape(-1, 6 if moving else 3)
+        return cls(discs=[(float(x), float(y), float(r)) for x, y, r in d[:, :3]],
+                   motions=[(float(a), float(b), float(c)) for a, b, c in d[:, 3:]] if moving else None,
+                   stamp=stamp)
+
+    def rows(self) -> np.ndarray:
+        """``(m, 6)`` rows ``(x, y, radius, vx, vy, pose_stamp)`` (standing discs: zero velocity)."""
+        d = np.asarray(self.discs, dtype=np.float64).reshape(-1, 3)
+        m = (np.asarray(self.motions, dtype=np.float64).reshape(-1, 3) if self.motions is not None
+             else np.zeros((len(d), 3)))
+        return np.hstack([d, m])
 
 
 class TileSummary(Message):

@@ -185,12 +185,15 @@ class World:
             self._static_cache = (polys, np.asarray(circles, dtype=np.float64).reshape(-1, 3))
         return self._static_cache
 
-    def geometry(self, include_robots: bool = True,
-                 exclude_robot: str | None = None) -> WorldGeometry:
-        """What a sonar can hit now: active obstacles, plus robot discs unless excluded."""
+    def geometry(self, include_robots: bool = True, exclude_robot: str | None = None,
+                 robots: dict[str, tuple[float, float, float]] | None = None) -> WorldGeometry:
+        """What a sonar can hit now: active obstacles, plus robot discs unless excluded.
+        ``robots``: the discs ``{id: (x, y, radius)}`` to use instead of the placed ones (a
+        node's robots driven on between their poses)."""
         polys, circles = self._static()
         if include_robots:
-            discs = [v for rid, v in self._robots.items() if rid != exclude_robot]
+            placed = self._robots if robots is None else robots
+            discs = [v for rid, v in placed.items() if rid != exclude_robot]
             if discs:
                 circles = np.vstack([circles, np.asarray(discs, dtype=np.float64)])
         return WorldGeometry.from_primitives(polygons=polys, circles=circles)

@@ -33,6 +33,7 @@ from wsn_common.geometry import Grid, scenario_sensors
 from wsn_common.protocol import (PROTOCOL_VERSION, READING_DTYPE, READING_SIZE, READINGS_HEADER_SIZE, CcdStatus,
                                  SensorAnnouncement, decode_readings, peek_reading_count)
 from wsn_common.regions import DirtyRegion
+from wsn_common.robot_motion import as_moving_discs
 from ccd_server.mapping.registry import AnnounceResult, SensorRegistry
 from ccd_server.mapping.robot_filter import robot_echo_range
 from wsn_common.tiling import Tile, bbox_meets
@@ -91,7 +92,7 @@ class MapCore:
                                     cones=self.map.cones) if with_baselines else None)
         self.counters = Counters()
         self.truth = np.zeros(self.grid.shape, dtype=np.uint8)
-        self.robot_discs = np.zeros((0, 3))
+        self.robot_discs = np.zeros((0, 6))  # (x, y, radius, vx, vy, pose_stamp)
         # per sensor, its window as it was before an applied reading last dropped it (its newest
         # range, fill and the dropping reading's stamp; fill 0 = none): ``_robot_readings``
         # restores it when that reading turns out to be a robot's own echo (``_note_drops``)
@@ -218,7 +219,7 @@ class MapCore:
         rng = np.concatenate(parts_r)
         stp = np.concatenate(parts_t)
         expected = robot_echo_range(self.sensors, idx, rng, self.robot_discs,
-                                    self.cfg.ccd.robot_echo_margin_m)
+                                    self.cfg.ccd.robot_echo_margin_m, stp, self.cfg.ccd.robot_disc_horizon_s)
         explained = ~np.isnan(expected)
         n_explained = int(explained.sum())
         c.filtered += n_explained
@@ -319,7 +320,9 @@ class MapCore:
         return self.map.expire(now)
 
     def set_robot_discs(self, discs: np.ndarray) -> None:
-        self.robot_discs = np.asarray(discs, dtype=np.float64).reshape(-1, 3)
+        """``(m, 3)`` ``(x, y, radius)`` or ``(m, 6)`` with each robot's motion ``(vx, vy,
+        pose_stamp)`` (``wsn_common.robot_motion``)."""
+        self.robot_discs = as_moving_discs(discs)
 
     # ---- views -----------------------------------------------------------------------------------
     def status(self, pending: int = 0, robots: list[str] | None = None, **guard) -> CcdStatus:

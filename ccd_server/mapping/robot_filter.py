@@ -11,6 +11,11 @@ all four corner sensors of the cell). Such a reading says nothing new about the 
 around itself, and otherwise applies the reading as free space up to the echo. Robots enter
 each other's plans as obstacles through their poses (see ``costmap``), so other robots remain
 obstacles.
+
+A moving robot's disc is where the robot was when the sonar pinged: carried from its newest
+pose to the reading's stamp at its velocity (``wsn_common.robot_motion``). The pose itself is
+5-20 cm behind a robot at 1 m/s by then, outside the margin, and its echoes were taken for
+obstacles all around it.
 """
 
 from __future__ import annotations
@@ -18,8 +23,8 @@ from __future__ import annotations
 import numpy as np
 
 from wsn_common.cone_geometry import first_hit_circles
-
 from wsn_common.geometry import SensorArray
+from wsn_common.robot_motion import as_moving_discs, carried_centres
 
 
 def robot_explained(
@@ -28,9 +33,11 @@ def robot_explained(
     ranges: np.ndarray,
     discs: np.ndarray,
     margin_m: float,
+    stamps: np.ndarray | None = None,
+    horizon_s: float = 0.0,
 ) -> np.ndarray:
     """Boolean mask over the readings whose echo a robot disc explains (``robot_echo_range``)."""
-    return ~np.isnan(robot_echo_range(sensors, index, ranges, discs, margin_m))
+    return ~np.isnan(robot_echo_range(sensors, index, ranges, discs, margin_m, stamps, horizon_s))
 
 
 def robot_echo_range(
@@ -39,6 +46,8 @@ def robot_echo_range(
     ranges: np.ndarray,
     discs: np.ndarray,
     margin_m: float,
+    stamps: np.ndarray | None = None,
+    horizon_s: float = 0.0,
 ) -> np.ndarray:
     """Per reading, the range (metres) a robot disc alone would give the sensor, when that
     explains the echo; NaN for a reading no disc explains. With several discs explaining one
@@ -49,20 +58,33 @@ def robot_echo_range(
     sensors : SensorArray
     index : (k,) int64, positions into ``sensors``.
     ranges : (k,) float64, metres, NaN = no echo.
-    discs : (m, 3) float64, robots as ``(x, y, radius)`` in metres.
+    discs : (m, 3) float64, robots as ``(x, y, radius)`` in metres, or (m, 6) with their
+        motion ``(vx, vy, pose_stamp)``: a moving disc is carried to each reading's stamp
+        (``wsn_common.robot_motion``), by at most ``horizon_s``.
     margin_m : float, how far the echo may be from the disc's expected range (noise, pose lag).
+    stamps : (k,) float64, the readings' stamps (needed for moving discs).
     """
     explained = np.full(index.shape[0], np.nan)
     if discs.size == 0 or index.size == 0:
         return explained
+    moving = as_moving_discs(discs)
+    if stamps is None:
+        moving = moving.copy()
+        moving[:, 3:5] = 0.0  # no reading times: nowhere to carry a disc to
     echo = ~np.isnan(ranges)
     sx, sy = sensors.x_m[index], sensors.y_m[index]
     reach = sensors.max_range_m[index]
-    for cx, cy, r in np.asarray(discs, dtype=np.float64).reshape(-1, 3):
-        to_centre = np.hypot(sx - cx, sy - cy)
-        near = np.flatnonzero(echo & (to_centre <= reach + r + margin_m))
+    for disc in moving:
+        x0, y0, r = disc[0], disc[1], disc[2]
+        travel = float(np.hypot(disc[3], disc[4])) * horizon_s
+        near = np.flatnonzero(echo & (np.hypot(sx - x0, sy - y0) <= reach + r + margin_m + travel))
         if near.size == 0:
             continue
+        if travel > 0 and stamps is not None:
+            cx, cy = carried_centres(disc, stamps[near], horizon_s)
+        else:
+            cx, cy = x0, y0
+        to_centre = np.hypot(sx[near] - cx, sy[near] - cy)
         i = index[near]
         expected = first_hit_circles(sensors.x_m[i], sensors.y_m[i], sensors.heading_rad[i],
                                      sensors.aperture_rad[i], sensors.max_range_m[i], cx, cy, r)
@@ -70,6 +92,6 @@ def robot_echo_range(
         # to its centre (a smaller real body than declared echoes from inside the disc)
         r_near = ranges[near]
         hit = (np.isfinite(expected) & (r_near >= expected - margin_m)
-               & (r_near <= np.maximum(expected, to_centre[near]) + margin_m))
+               & (r_near <= np.maximum(expected, to_centre) + margin_m))
         explained[near[hit]] = np.fmin(explained[near[hit]], expected[hit])
     return explained

@@ -51,6 +51,7 @@ from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, path_cost, p
 from wsn_common.protocol import (FleetRobot, Goal, NoPathDetail, PathMsg, PlanReason, Pose, RobotDescription,
                                  RobotPhase)
 from wsn_common.regions import DirtyRegion
+from wsn_common.robot_motion import Motion, next_motion
 
 NO_PATH_COST = -1.0  # the cost field of a no_path message (JSON has no infinity)
 
@@ -110,6 +111,7 @@ class RobotTrack:
     waiting_since: float | None = None  # CCD time it began to wait on other robots
     avoid: dict[str, float] = field(default_factory=dict)  # robots it routes around, until CCD time
     new_plan_t: float = -1e18  # CCD time of its last new plan (not a refresh)
+    motion: Motion | None = None  # its newest pose and velocity, for the echo filter
 
     @property
     def parked(self) -> bool:
@@ -329,6 +331,9 @@ class Navigator:
     def set_pose(self, robot_id: str, pose: Pose, now: float | None = None) -> None:
         tr = self.track(robot_id)
         tr.pose = pose
+        speed = tr.max_speed_mps if tr.max_speed_mps is not None else self.cfg.robot.max_speed_mps
+        tr.motion = next_motion(tr.motion, pose.x, pose.y, pose.stamp,
+                                max_gap_s=self.cfg.ccd.robot_disc_horizon_s, max_speed_mps=2.0 * speed)
         if now is not None:
             tr.last_heard_t = now
         self._apply_overlays(tr)
@@ -437,9 +442,12 @@ class Navigator:
                 self._feed(tr, cost.follow(layer.base, layer.weight, changed, self.S, region))
 
     def robot_discs(self) -> np.ndarray:
-        """(m, 3) ``(x, y, radius)`` of every robot with a known pose (for the echo filter)."""
-        rows = [(t.pose.x, t.pose.y, t.radius_m) for t in self.robots.values() if t.pose is not None]
-        return np.asarray(rows, dtype=float).reshape(-1, 3)
+        """(m, 6) ``(x, y, radius, vx, vy, pose_stamp)`` of every robot with a known pose, for
+        the echo filter, which carries each disc to its readings' times (a velocity above twice
+        the robot's speed is a jump, not motion: zero)."""
+        rows = [(t.pose.x, t.pose.y, t.radius_m, t.motion.vx_mps, t.motion.vy_mps, t.motion.stamp)
+                for t in self.robots.values() if t.pose is not None and t.motion is not None]
+        return np.asarray(rows, dtype=float).reshape(-1, 6)
 
     def _really_blocked(self, tr: RobotTrack, path: np.ndarray) -> bool:
         """Hysteresis for keeping a plan: a lethal point of the current path blocks it only if

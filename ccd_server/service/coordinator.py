@@ -140,9 +140,7 @@ class TiledMapService(MapFeed):
         return self.map.sets(region)
 
     def set_robot_discs(self, discs: np.ndarray) -> None:
-        d = np.asarray(discs, dtype=np.float64).reshape(-1, 3)
-        msg = RobotDiscs(discs=[tuple(float(v) for v in row) for row in d], stamp=time.time())
-        self._discs_pub.put(msg.to_bytes())
+        self._discs_pub.put(RobotDiscs.of(discs, time.time()).to_bytes())
 
     # ---- messages (on the loop) ------------------------------------------------------------------
     def _tile_message(self, cls, key: str, payload: bytes):

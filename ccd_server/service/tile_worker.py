@@ -71,8 +71,9 @@ class TileWorkerService(MapCoreFeed):
                 self.guard.count_malformed("robot_discs")
                 log.warning("ignored malformed robot discs: %s", err)
                 return
-            d = np.asarray(discs.discs, dtype=np.float64).reshape(-1, 3)
+            d = discs.rows()
             # a forged disc must not explain (and so hide) every echo: radii as the CCD caps them
+            # (its motion only moves it, by at most ccd.robot_disc_horizon_s of it)
             d[:, 2] = np.clip(d[:, 2], 0.0, self.cfg.ccd.max_robot_radius_m)
             self.core.set_robot_discs(d)
         else:
