@@ -100,7 +100,8 @@ class PlanEvent:
     means stop (``reason`` ``no_path``, with a ``detail``, or ``cancelled``). ``final`` False:
     the last waypoint is a hold or retreat point (``wait``, ``yield``): drive there, stop and
     wait for the next plan. ``stamp`` is the CCD's send time, ``received_s`` the link's clock
-    when it took the plan.
+    when it took the plan, ``sent_s`` when it was sent on that clock (``PlanOrder``: a plan
+    that came late is valid for that much less).
     """
 
     plan_id: int
@@ -111,12 +112,14 @@ class PlanEvent:
     ccd_epoch: str | None
     stamp: float
     received_s: float
+    sent_s: float | None = None
 
     @classmethod
-    def of(cls, msg: PathMsg, received_s: float) -> "PlanEvent":
+    def of(cls, msg: PathMsg, received_s: float, sent_s: float | None = None) -> "PlanEvent":
         return cls(plan_id=msg.plan_id, waypoints=tuple((float(x), float(y)) for x, y in msg.waypoints),
                    reason=PlanReason(msg.reason), detail=msg.detail, final=msg.final,
-                   ccd_epoch=msg.ccd_epoch, stamp=msg.stamp, received_s=float(received_s))
+                   ccd_epoch=msg.ccd_epoch, stamp=msg.stamp, received_s=float(received_s),
+                   sent_s=None if sent_s is None else float(sent_s))
 
     @property
     def points(self) -> np.ndarray:
@@ -206,13 +209,13 @@ class LinkCore:
             log.info("%s: following CCD %s", self.robot_id, self.following.followed)
         verdict = self.order.judge(msg.plan_id, msg.ccd_epoch, now)
         if verdict == PlanVerdict.SAME:
-            self.order.heard(now)
+            self.order.heard(now, msg.stamp)
             return None
         if verdict == PlanVerdict.LATE:
             self.late += 1
             return None
-        self.order.take(msg.plan_id, msg.ccd_epoch, now)
-        event = PlanEvent.of(msg, now)
+        self.order.take(msg.plan_id, msg.ccd_epoch, now, msg.stamp)
+        event = PlanEvent.of(msg, now, self.order.last_heard_s)
         if event.reason == PlanReason.CANCELLED and not self._goal_unanswered and self.goal is not None:
             log.info("%s: the goal was cancelled", self.robot_id)
             self.goal = None
@@ -318,7 +321,8 @@ class CcdNavigation:
 
     def plans(self, now: float, state: RobotState, follower: PlanFollower) -> list[PlanUpdate]:
         updates: list[PlanUpdate] = [
-            NewPlan(ev.plan_id, ev.waypoints, ev.reason, ev.ccd_epoch, detail=ev.detail, final=ev.final)
+            NewPlan(ev.plan_id, ev.waypoints, ev.reason, ev.ccd_epoch, detail=ev.detail, final=ev.final,
+                    heard_s=ev.sent_s)
             for ev in self.link.tick(now)]
         heard = self.link.core.order.last_heard_s
         if heard > self._confirmed_s:

@@ -117,8 +117,9 @@ class RobotClient:
     def _take(self, update: PlanUpdate, now: float) -> None:
         match update:
             case NewPlan(plan_id=plan_id, waypoints=waypoints, reason=reason, ccd_epoch=ccd_epoch,
-                         detail=detail, final=final):
-                if self.follower.on_plan(plan_id, waypoints, reason, now, ccd_epoch, final=final):
+                         detail=detail, final=final, heard_s=heard_s):
+                sent = now if heard_s is None else min(heard_s, now)
+                if self.follower.on_plan(plan_id, waypoints, reason, sent, ccd_epoch, final=final):
                     self._record_plan(now, plan_id, reason, len(waypoints))
                     self._explain(reason, detail, final, len(waypoints))
             case ConfirmPlan(heard_s=heard_s):

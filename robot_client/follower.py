@@ -14,7 +14,8 @@ the current plan is stale: then the lower id is what the CCD still sends, and it
 current plan, so one forged message with a huge id holds a robot for ``stale_plan_s`` at most.
 The same id again is the CCD's periodic re-send: it changes nothing but counts as a sign of
 life. A plan stays *valid* until ``stale_plan_s`` after the last
-message of the current plan; past that the robot brakes (``stopped_stale``) until the next
+message of the current plan was sent (``PlanOrder``: a message that came late counts as
+heard that much earlier); past that the robot brakes (``stopped_stale``) until the next
 message of the current plan or a newer plan. These rules are ``PlanOrder``'s, shared with the
 robot API (``robot_client.api``), which hands a user's robot only the plans they let through.
 An empty waypoint list (the CCD sends it with reason ``PlanReason.NO_PATH``,
@@ -50,6 +51,7 @@ from __future__ import annotations
 
 import math
 import operator
+from collections import deque
 from enum import StrEnum
 from typing import Sequence
 
@@ -90,13 +92,25 @@ class PlanOrder:
     ``stale_plan_s``): then the lower id is what the CCD still sends, and it is new. A plan of
     another epoch is new whatever its id. ``judge`` only looks; ``take`` and ``heard`` commit,
     so a caller can check a message before it becomes current.
+
+    A message vouches for its plan as of when it was sent, not when it arrived. Given its
+    ``sent_s`` (the message's ``stamp``, the sender's clock), it counts as heard ``now`` less
+    how much later it came than the quickest of the last ``DELAY_WINDOW`` messages of that epoch
+    (the sender's clock offset cancels out). Keep-alives a CCD queued just before it was paused
+    and delivered after it resumed, seconds old, therefore do not bring a stale plan back to
+    life (the chaos soak's ``moving_without_plan``: a robot drove on for a second before the
+    resumed CCD had said anything new).
     """
+
+    DELAY_WINDOW = 32  # messages (refreshes every stale_plan_s / 3: 10-30 s of them)
 
     def __init__(self, stale_plan_s: float) -> None:
         self.stale_plan_s = float(stale_plan_s)
         self.plan_id: int | None = None
         self.epoch: str | None = None
-        self.last_heard_s = -math.inf  # receive time of the last message of the current plan
+        self.last_heard_s = -math.inf  # when the last message of the current plan was sent, on this clock
+        self._delays: deque[float] = deque(maxlen=self.DELAY_WINDOW)  # arrival - stamp, this epoch
+        self._delays_epoch: str | None = None
 
     def judge(self, plan_id: int, epoch: str | None, now: float) -> PlanVerdict:
         plan_id = operator.index(plan_id)
@@ -107,15 +121,27 @@ class PlanOrder:
             return PlanVerdict.LATE
         return PlanVerdict.NEW
 
-    def take(self, plan_id: int, epoch: str | None, now: float) -> None:
-        """``plan_id`` of ``epoch`` is the current plan from ``now`` on."""
+    def take(self, plan_id: int, epoch: str | None, now: float, sent_s: float | None = None) -> None:
+        """``plan_id`` of ``epoch``, arrived at ``now`` (sent at ``sent_s``, the sender's clock),
+        is the current plan."""
         self.plan_id = operator.index(plan_id)
         self.epoch = epoch
-        self.last_heard_s = float(now)
+        self.last_heard_s = self._sent_at(float(now), sent_s, epoch)
 
-    def heard(self, now: float) -> None:
-        """A keep-alive of the current plan at ``now``."""
-        self.last_heard_s = max(self.last_heard_s, float(now))
+    def heard(self, now: float, sent_s: float | None = None) -> None:
+        """A keep-alive of the current plan, arrived at ``now`` (sent at ``sent_s``)."""
+        self.last_heard_s = max(self.last_heard_s, self._sent_at(float(now), sent_s, self.epoch))
+
+    def _sent_at(self, now: float, sent_s: float | None, epoch: str | None) -> float:
+        """When a message arriving at ``now`` was sent, on this clock (``now`` without ``sent_s``)."""
+        if sent_s is None or not math.isfinite(sent_s):
+            return now
+        if epoch != self._delays_epoch:
+            self._delays.clear()
+            self._delays_epoch = epoch
+        delay = now - float(sent_s)
+        self._delays.append(delay)
+        return now - (delay - min(self._delays))
 
     def is_stale(self, now: float) -> bool:
         """A plan was taken and nothing of it has been heard for ``stale_plan_s``."""

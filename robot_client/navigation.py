@@ -28,7 +28,7 @@ class NewPlan:
     ``waypoints`` is ``[[x, y], ...]`` in metres (empty with ``PlanReason.NO_PATH`` or
     ``CANCELLED``); ``ccd_epoch`` the sending CCD's epoch (None for a robot's own plans);
     ``detail`` why there is no path; ``final`` False when the last waypoint is a point to hold
-    at, not the goal.
+    at, not the goal; ``heard_s`` when the CCD sent it, on the drive loop's clock (None: now).
     """
 
     plan_id: int
@@ -37,6 +37,7 @@ class NewPlan:
     ccd_epoch: str | None = None
     detail: str | None = None
     final: bool = True
+    heard_s: float | None = None
 
 
 @dataclass(frozen=True)

@@ -10,7 +10,7 @@ import pytest
 
 from wsn_common.config import RobotConfig
 from wsn_common.errors import MessageError
-from robot_client.follower import (FollowerStatus, PlanFollower, corner_speed_caps,
+from robot_client.follower import (FollowerStatus, PlanFollower, PlanOrder, corner_speed_caps,
                                    resume_index)
 from robot_client.kinematics import RobotState, braking_distance, step
 
@@ -328,3 +328,32 @@ def test_plan_order_judges_before_it_commits():
     order.heard(0.9)
     assert not order.is_stale(1.8) and order.is_stale(1.95)
     assert order.judge(4, "e", 1.95) == PlanVerdict.NEW  # stale: what the CCD still sends
+
+
+def test_a_keep_alive_counts_from_when_it_was_sent_not_when_it_came():
+    """PlanOrder: the sender's clock may be off by any amount (here 100 s); what counts is how
+    much later than the quickest recent message a message came. A keep-alive queued before the
+    CCD was paused and delivered 2 s late does not bring a stale plan back; a fresh one does."""
+    order = PlanOrder(1.0)
+    skew = 100.0  # the CCD's clock is 100 s behind the robot's
+    order.take(5, "e", 10.0, sent_s=10.0 - skew - 0.01)  # 10 ms on the way
+    order.heard(10.3, sent_s=10.3 - skew - 0.01)
+    assert order.last_heard_s == pytest.approx(10.3)
+    assert order.is_stale(11.5)  # the CCD paused: nothing for 1.2 s
+    order.heard(12.0, sent_s=10.0 - skew)  # queued at 10.0, delivered at 12.0
+    assert order.last_heard_s == pytest.approx(10.3) and order.is_stale(12.0)
+    order.heard(12.1, sent_s=12.1 - skew - 0.012)  # the resumed CCD's own keep-alive
+    assert not order.is_stale(12.1) and order.last_heard_s == pytest.approx(12.098)
+
+
+def test_a_late_new_plan_is_valid_for_that_much_less_and_a_new_epoch_has_its_own_clock():
+    order = PlanOrder(1.0)
+    order.take(5, "e", 10.0, sent_s=10.0)
+    order.take(6, "e", 12.0, sent_s=11.5)  # came 0.5 s later than the quickest
+    assert order.last_heard_s == pytest.approx(11.5) and order.is_stale(12.6)
+    order.take(1, "f", 20.0, sent_s=-50.0)  # another CCD, another clock: its first message is on time
+    assert order.last_heard_s == 20.0
+    order.take(2, "f", 21.0, sent_s=-49.0)
+    assert order.last_heard_s == pytest.approx(21.0)
+    order.heard(21.5)  # no stamp: heard when it came
+    assert order.last_heard_s == 21.5

@@ -45,8 +45,11 @@ def test_fresh_plans_need_no_goal_and_a_stale_plan_brings_the_goal_back(cfg):
     assert core.on_path(no_path, 10.0) is not None
     assert core.wanted(10.0 + cfg.robot.stale_plan_s / 2) is None
     assert core.wanted(10.0 + 1.01 * cfg.robot.stale_plan_s) == "stale"  # a stale no_path too
-    assert core.on_path(no_path.model_copy(update={"reason": PlanReason.REFRESH}), 10.9) is None
-    assert core.wanted(10.0 + 1.01 * cfg.robot.stale_plan_s) is None  # the keep-alive counts
+    late = no_path.model_copy(update={"reason": PlanReason.REFRESH})  # stamped 10.0, queued 0.9 s
+    assert core.on_path(late, 10.9) is None
+    assert core.wanted(10.9) == "stale"  # it vouches for the plan as of 10.0 only
+    assert core.on_path(late.model_copy(update={"stamp": 10.9}), 10.9) is None
+    assert core.wanted(10.0 + 1.01 * cfg.robot.stale_plan_s) is None  # the fresh keep-alive counts
     core.on_token("e1", False, 11.0)
     assert core.wanted(11.0) == "no_ccd"
 

@@ -40,9 +40,12 @@ class Clock:
 class PlayedCcd:
     """Hears the robots' lifecycle messages and poses; sends plans and fleets."""
 
-    def __init__(self, network: MemoryNetwork, epoch: str = "e1") -> None:
+    def __init__(self, network: MemoryNetwork, epoch: str = "e1", clock=time.time) -> None:
+        """``clock`` stamps its messages: a CCD's clock runs at the rate of the robot's (the
+        robot counts a plan as sent when its stamp says, ``PlanOrder``)."""
         self.bus = network.bus()
         self.epoch = epoch
+        self.clock = clock
         self.token = self.bus.token(KEYS.ccd_alive(epoch))
         self.heard: list[tuple[str, str, object]] = []  # (kind, robot id, message)
         self.alive: list[tuple[str, bool]] = []
@@ -61,7 +64,7 @@ class PlayedCcd:
     def plan(self, plan_id: int, waypoints=((0.5, 0.5), (1.5, 0.5)), reason=PlanReason.NEW_GOAL, *,
              final: bool = True, detail: str | None = None, epoch: str | None = None, robot_id: str = "r1") -> None:
         msg = PathMsg(plan_id=plan_id, map_version=1, waypoints=list(waypoints), cost=1.0, reason=reason,
-                      stamp=time.time(), detail=detail, final=final,
+                      stamp=self.clock(), detail=detail, final=final,
                       ccd_epoch=self.epoch if epoch is None else epoch)
         self.bus.put(KEYS.robot_path(robot_id), msg.to_bytes())
 
@@ -227,7 +230,7 @@ def test_a_new_ccd_hears_join_and_goal_at_once_after_the_followed_one_went(netwo
 
 
 def test_stale_plans_bring_the_goal_back_at_most_every_goal_resend_s(network, link, clock):
-    ccd = PlayedCcd(network)
+    ccd = PlayedCcd(network, clock=clock)
     lk = link()
     t0 = clock.t
     lk.set_goal(x=1.5, y=0.5)
@@ -255,6 +258,33 @@ def test_stale_plans_bring_the_goal_back_at_most_every_goal_resend_s(network, li
         lk.tick()
     network.settle()
     assert len(ccd.of("goal")) == n  # fresh plans: no goal
+
+
+def test_a_keep_alive_sent_before_a_silence_does_not_revive_a_stale_plan(network, link, clock):
+    """A CCD paused by its host delivers what it had queued when it resumes: a keep-alive
+    stamped before the pause, arriving after the plan went stale, leaves it stale (the robot
+    stays stopped); the resumed CCD's own keep-alive makes it valid again."""
+    ccd = PlayedCcd(network, clock=clock)
+    lk = link()
+    t0 = clock.t
+    lk.set_goal(x=1.5, y=0.5)
+    ccd.plan(1)
+    network.settle()
+    lk.tick()
+    queued = clock.t  # the CCD queues a keep-alive here, then is paused
+    clock.t = t0 + 1.5
+    lk.tick()
+    assert lk.plan_stale()
+    msg = PathMsg(plan_id=1, map_version=1, waypoints=[(0.5, 0.5), (1.5, 0.5)], cost=1.0,
+                  reason=PlanReason.REFRESH, stamp=queued, ccd_epoch=ccd.epoch)
+    ccd.bus.put(KEYS.robot_path("r1"), msg.to_bytes())  # delivered on resume, 1.5 s old
+    network.settle()
+    lk.tick()
+    assert lk.plan_stale()
+    ccd.plan(1, reason=PlanReason.REFRESH)  # the resumed CCD's own
+    network.settle()
+    lk.tick()
+    assert not lk.plan_stale()
 
 
 def test_without_a_goal_the_join_is_repeated_until_the_fleet_lists_the_robot(network, link, clock):
