@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from ccd_server.fleet import Clearance, FleetCoordinator, FleetMember, Instruction
+from ccd_server.fleet.coordinator import moved_on
 from ccd_server.fleet.schedule import arc_lengths, points_at
 from wsn_common.config import FleetConfig
 from wsn_common.discs import dilate_disc
@@ -419,18 +420,86 @@ def test_first_deadlock_puts_the_waiter_ahead() -> None:
 
 
 def test_vet_lets_a_reroute_go_between_rounds_only_when_it_is_clear_of_every_schedule():
-    """FleetCoordinator.vet: a new path checked against the last round's schedules of all the
-    others (moved on to now) goes at once when it needs no wait; one that would meet another
-    robot's schedule, a robot the round did not schedule, or a stale round is left to a round."""
+    """FleetCoordinator.vet: a new path timed against the last round's schedules of all the
+    others (moved on to now) goes at once; a robot the round did not schedule, a round two
+    intervals old or a member without a path is left to a round."""
     fc = FleetCoordinator(CFG)
     a = FleetMember("a", (1.0, 1.0), R, SPEED, np.array([[1.0, 1.0], [3.0, 1.0]]), 0.0)
     b = FleetMember("b", (2.0, 2.0), R, SPEED, np.array([[2.0, 2.0], [2.0, 3.0]]), 1.0)  # drives away north
     fc.coordinate([a, b], 10.0)
     t = 10.0 + 0.5 * CFG.step_s
     away = FleetMember("a", a.xy, R, SPEED, np.array([[1.0, 1.0], [1.0, 0.2]]), 0.0)  # south, clear of b
-    c = fc.vet(away, ["a", "b"], t)
-    assert c is not None and c.instruction == Instruction.GO and c.final and fc.stats.vetted == 1
-    across = FleetMember("a", a.xy, R, SPEED, np.array([[1.0, 1.0], [2.0, 2.2], [2.0, 3.0]]), 0.0)  # to b's goal
-    assert fc.vet(across, ["a", "b"], t) is None
-    assert fc.vet(away, ["a", "b", "newcomer"], t) is None  # not in the round's schedules
-    assert fc.vet(away, ["a", "b"], 10.0 + 1.5 * CFG.step_s) is None  # the round is a step old
+    out = fc.vet([away], ["a", "b"], t)
+    assert out is not None and set(out) == {"a"} and fc.stats.vetted == 1
+    assert out["a"].instruction == Instruction.GO and out["a"].final
+    assert fc.vet([away], ["a", "b", "newcomer"], t) is None  # not in the round's schedules
+    assert fc.vet([away], ["a", "b"], 10.0 + 1.5 * CFG.step_s) is not None  # moved on 1.5 steps
+    assert fc.vet([away], ["a", "b"], 10.0 + 2.01 * CFG.step_s) is None  # two round intervals old
+    lost = FleetMember("a", a.xy, R, SPEED, None, 0.0)
+    assert fc.vet([lost], ["a", "b"], t) is None and fc.vet([], ["a", "b"], t) is None
+
+
+def test_vet_holds_a_reroute_short_of_another_robot_s_schedule():
+    """A new path across b's schedule is timed as the lowest priority would be: a GO to a hold
+    point short of b's way (not final), waiting for b, and clear of b's schedule at every step."""
+    fc = FleetCoordinator(CFG)
+    a = FleetMember("a", (1.0, 1.0), R, SPEED, np.array([[1.0, 1.0], [0.2, 1.0]]), 0.0)
+    b = FleetMember("b", (2.0, 0.2), R, SPEED, np.array([[2.0, 0.2], [2.0, 4.0]]), 1.0)  # north, across y = 1
+    fc.coordinate([a, b], 10.0)
+    t = 10.0 + 0.5 * CFG.step_s
+    across = FleetMember("a", a.xy, R, SPEED, np.array([[1.0, 1.0], [3.0, 1.0]]), 0.0)
+    out = fc.vet([across], ["a", "b"], t)
+    assert out is not None
+    c = out["a"]
+    assert not c.final and c.blocked_by == ("b",) and c.path_xy[-1][0] < 2.0 - 2 * R
+    b_now = fc.reservations["b"]
+    gap = np.hypot(*(c.schedule_xy - b_now).T).min()
+    assert gap > 2 * R  # the schedules (b's as of the round) never meet
+
+
+def test_vet_times_several_reroutes_against_each_other_too():
+    """Two robots rerouted in one pass onto crossing ways: vetted in the round's order, the
+    second is timed against the first's new schedule, not only the last round's."""
+    fc = FleetCoordinator(CFG)
+    a = FleetMember("a", (1.0, 2.0), R, SPEED, np.array([[1.0, 2.0], [0.2, 2.0]]), 0.0)
+    b = FleetMember("b", (2.0, 1.0), R, SPEED, np.array([[2.0, 1.0], [2.0, 0.2]]), 1.0)
+    fc.coordinate([a, b], 10.0)
+    t = 10.0 + 0.5 * CFG.step_s
+    a_new = FleetMember("a", a.xy, R, SPEED, np.array([[1.0, 2.0], [3.0, 2.0]]), 0.0)  # east along y = 2
+    b_new = FleetMember("b", b.xy, R, SPEED, np.array([[2.0, 1.0], [2.0, 3.0]]), 1.0)  # north across it
+    out = fc.vet([b_new, a_new], ["a", "b"], t)
+    assert out is not None and set(out) == {"a", "b"} and fc.stats.vetted == 2
+    assert out["a"].instruction == Instruction.GO and out["a"].final  # first in the order
+    assert not out["b"].final and out["b"].blocked_by == ("a",)  # waits for a's new way
+    gap = np.hypot(*(out["a"].schedule_xy - out["b"].schedule_xy).T).min()
+    assert gap > 2 * R
+
+
+
+
+def test_moved_on_interpolates_a_schedule_in_time_both_ways():
+    sched = np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [2.0, 1.0]])
+    np.testing.assert_allclose(moved_on(sched, 1.5), [[1.5, 0.0], [2.0, 0.5], [2.0, 1.0], [2.0, 1.0]])
+    np.testing.assert_allclose(moved_on(sched, -1.0), [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [2.0, 0.0]])
+    np.testing.assert_allclose(moved_on(sched, 0.0), sched)
+
+
+def test_vet_works_up_to_two_round_intervals_and_keeps_a_vetted_schedule_on_the_round_s_clock():
+    """With rounds every 0.2 s a reroute 0.25 s after the round is vetted against the others'
+    schedules moved on by 2.5 steps; its own schedule is kept on the round's time base, so a
+    second reroute later sees it where it will be then (not shifted by the first vet's delay)."""
+    cfg = FleetConfig(round_interval_s=0.2)
+    fc = FleetCoordinator(cfg)
+    a = FleetMember("a", (1.0, 1.0), R, SPEED, np.array([[1.0, 1.0], [1.0, 0.2]]), 0.0)
+    b = FleetMember("b", (3.0, 3.0), R, SPEED, np.array([[3.0, 3.0], [3.0, 4.0]]), 1.0)
+    fc.coordinate([a, b], 10.0)
+    a_new = FleetMember("a", (1.0, 1.0), R, SPEED, np.array([[1.0, 1.0], [3.0, 1.0]]), 0.0)
+    out = fc.vet([a_new], ["a", "b"], 10.25)
+    assert out is not None and out["a"].final
+    kept = fc.reservations["a"]
+    # at the round's t = 0 and up to the vet it stands at its start, then drives east at 0.5 m/s
+    np.testing.assert_allclose(kept[:3], [[1.0, 1.0]] * 3, atol=1e-9)
+    at_05 = moved_on(kept, 0.5 / cfg.step_s)[0]  # 0.5 s after the round, 0.25 s after the vet
+    assert at_05[0] == pytest.approx(1.0 + SPEED * 0.25, abs=0.03) and at_05[1] == pytest.approx(1.0)
+    assert fc.vet([a_new], ["a", "b"], 10.35) is not None  # within two intervals
+    assert fc.vet([a_new], ["a", "b"], 10.41) is None  # the round is two intervals old

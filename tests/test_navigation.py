@@ -486,6 +486,30 @@ def test_a_lone_reroute_goes_out_before_the_fleet_round_and_the_round_follows_ne
     assert fleet.stats.rounds == rounds + 1  # the round, in the next pass
 
 
+def test_reroutes_of_several_robots_in_one_pass_go_out_before_the_fleet_round():
+    """Two robots whose plans one change blocks: both reroutes are vetted together (each clear
+    of the other's new schedule and of the last round's), sent in that pass, and the round runs
+    in the next."""
+    nav = navigator()
+    nav.set_pose("b", Pose(x=0.2, y=0.2, stamp=0.0), now=0.0)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    nav.set_goal("b", Goal(x=1.3, y=0.2), now=0.0)  # parallel to a, along the bottom
+    nav.due(0.0, 1)
+    fleet = nav.traffic.coordinator
+    rounds, vetted = fleet.stats.rounds, fleet.stats.vetted
+    S, U = free_map()
+    S[box(0.6, 0.45, 0.7, 0.55)] = 0.0  # across a's straight plan
+    S[box(0.6, 0.15, 0.7, 0.25)] = 0.0  # across b's
+    change_map(nav, S, U)
+    t = 0.5 * CFG.fleet.step_s
+    out = dict(nav.due(t, 2))
+    assert set(out) == {"a", "b"}
+    assert all(m.reason in (PlanReason.MAP_CHANGED, PlanReason.WAIT) for m in out.values())
+    assert fleet.stats.vetted == vetted + 2 and fleet.stats.rounds == rounds  # sent without a round
+    nav.due(t + 0.001, 2)
+    assert fleet.stats.rounds == rounds + 1
+
+
 def test_the_darkness_under_another_moving_robot_is_no_obstacle_on_the_way_but_beside_it_is():
     """With fleet coordination, a robot driving across another one's way is in its schedule,
     not its map: the dark map under that robot's body (the sensors cannot see under it) does not

@@ -295,6 +295,10 @@ class FleetConfig(_Model):
 
     enabled: bool = Field(True, description="off: every robot is planned alone (other robots only as discs)")
     step_s: float = Field(0.1, gt=0, description="time step of the space-time reservations")
+    round_interval_s: float | None = Field(
+        None, gt=0, description="a coordination round at most this often, and whenever a robot's own plan "
+                                "changed (None: every step_s); between rounds reroutes are vetted against the "
+                                "last round's schedules (FleetCoordinator.vet, up to two intervals old)")
     horizon_s: float = Field(8.0, gt=0, description="how far ahead robots reserve space-time")
     separation_margin_m: float = Field(
         0.06, ge=0, description="reservations keep two robots this much farther apart than their radii")

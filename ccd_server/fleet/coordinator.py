@@ -26,11 +26,13 @@ velocity decomposition, Kant & Zucker 1986; Open-RMF's traffic schedule):
 5. A robot reserved with precedence that has reached its retreat is released at the end of the
    round when its own path, tuned against *all* the other schedules of the round, is clear
    (pairwise clearance is symmetric, so nobody else has to change).
-Between rounds, ``vet`` checks one robot's new path (a reroute around an obstacle) against the
-last round's schedules of all the others, moved on to now: when it can drive the path without
-waiting it may go at once (pairwise clearance against every other schedule, lower priorities
-included, keeps the joint schedule conflict-free), and the next round re-plans it in its place.
-A reroute thus does not wait for a whole round (10-40 ms for 20 robots on a busy machine).
+Between rounds, ``vet`` times the robots' new paths (reroutes around an obstacle) against the
+last round's schedules of all the others, moved on to now, and against each other, in the
+round's order: each drives its path, or up to the point where it must wait, clear of every
+other schedule (pairwise clearance against all of them, lower priorities included, keeps the
+joint schedule conflict-free: it is what the round would give them at the lowest priorities).
+They go at once, and the next round re-plans them in their places. A reroute thus does not wait
+for a whole round (10-40 ms for 20 robots on a busy machine).
 
 6. Deadlocks: a robot that WAITs (or is held) without progress (moving < 1 cm) for
    ``deadlock_after_s`` while none of the robots it waits for progresses, directly or through
@@ -92,6 +94,19 @@ class _Attempt:
     dropped_precedence: set[str] = field(default_factory=set)
 
 
+def moved_on(schedule: np.ndarray, steps: float) -> np.ndarray:
+    """A schedule ``(H+1, 2)`` as seen ``steps`` (fractional) steps later: each step's position
+    interpolated along it, the last one held at the end; negative ``steps``: as seen that much
+    earlier, the first one held before it began."""
+    sched = np.asarray(schedule, dtype=float)
+    h = len(sched) - 1
+    at = np.clip(np.arange(h + 1) + float(steps), 0, h)
+    i0 = np.floor(at).astype(np.int64)
+    i1 = np.minimum(i0 + 1, h)
+    u = (at - i0)[:, None]
+    return sched[i0] + u * (sched[i1] - sched[i0])
+
+
 def _dist(a: tuple[float, float] | np.ndarray, b: tuple[float, float] | np.ndarray) -> float:
     return float(np.hypot(a[0] - b[0], a[1] - b[1]))
 
@@ -102,6 +117,7 @@ class FleetCoordinator:
     def __init__(self, cfg: FleetConfig) -> None:
         self.cfg = cfg
         self.n_steps = max(1, int(round(cfg.horizon_s / cfg.step_s)))
+        self.round_interval_s = cfg.round_interval_s or cfg.step_s
         self.stats = FleetStats()
         self.order: list[str] = []
         """The priority order of the robots that had a path (first = planned first)."""
@@ -157,32 +173,43 @@ class FleetCoordinator:
         self.stats.last_round_ms = (time.perf_counter() - t0) * 1e3
         return out
 
-    def vet(self, member: FleetMember, robot_ids: Sequence[str], now_s: float) -> Clearance | None:
-        """Between rounds (module docstring): GO to its goal for ``member``'s new path when it
-        can drive it without waiting against the last round's schedules of the others, moved
-        on to ``now_s``; None when a round must decide (no schedules from the last
-        ``step_s``, a robot in ``robot_ids`` -- every robot known now -- that the round did not
-        schedule, a yielding robot, or a wait or conflict on the new path)."""
-        rid = member.robot_id
+    def vet(self, members: Sequence[FleetMember], robot_ids: Sequence[str],
+            now_s: float) -> dict[str, Clearance] | None:
+        """Between rounds (module docstring): clearances for these members' new paths (reroutes
+        around an obstacle), timed against the last round's schedules of the others, moved on
+        to ``now_s``, and against the ones vetted before them (in the round's priority order).
+        A path it can drive without waiting is a GO to its goal; one that must wait is a GO to
+        its hold point (or a WAIT) with the robots it waits for, as a round would give the
+        lowest priority. None when a round must decide: no schedules from the last
+        two ``round_interval_s``, a robot in ``robot_ids`` (every robot known now) that the round did not
+        schedule, a member parked, without a path or yielding, or a path no timing keeps clear."""
         dt = now_s - self.reserved_at_s
-        tr = self._tracks.get(rid)
-        if (member.parked or member.path_xy is None or not 0.0 <= dt < self.cfg.step_s or tr is None
-                or tr.precedence or tr.retreat_target is not None
+        if (not members or not 0.0 <= dt < 2.0 * self.round_interval_s
                 or any(o not in self.reservations for o in robot_ids)):
             return None
-        u = dt / self.cfg.step_s
-        table = ReservationTable(self.n_steps, capacity=len(self.reservations))
+        fresh = {m.robot_id: m for m in members}
+        for m in members:
+            tr = self._tracks.get(m.robot_id)
+            if m.parked or m.path_xy is None or tr is None or tr.precedence or tr.retreat_target is not None:
+                return None
+        table = ReservationTable(self.n_steps, capacity=len(self.reservations) + len(members))
         for oid, sched in self.reservations.items():
-            if oid != rid:
-                later = np.vstack([sched[1:], sched[-1:]])
-                table.add(oid, sched + u * (later - sched), self._radii[oid])
-        prof = tune(working_path(member.xy, member.path_xy), member.radius_m, member.max_speed_mps,
-                    self.cfg.step_s, table, self.cfg.separation_margin_m)
-        if not prof.feasible or prof.waits:
-            return None
-        self.reservations[rid] = prof.xy  # until the next round (due at once) re-plans it
-        self.stats.vetted += 1
-        return Clearance(rid, Instruction.GO, prof.path_xy, True, (), prof.xy)
+            if oid not in fresh:
+                table.add(oid, moved_on(sched, dt / self.cfg.step_s), self._radii[oid])
+        rank = {rid: k for k, rid in enumerate(self.order)}
+        out: dict[str, Clearance] = {}
+        for m in sorted(members, key=lambda m: rank.get(m.robot_id, len(rank))):
+            assert m.path_xy is not None, "checked above"
+            prof = tune(working_path(m.xy, m.path_xy), m.radius_m, m.max_speed_mps,
+                        self.cfg.step_s, table, self.cfg.separation_margin_m)
+            if not prof.feasible:
+                return None
+            out[m.robot_id] = self._own(m, prof, table)
+            table.add(m.robot_id, prof.xy, m.radius_m)
+        for rid, c in out.items():  # until the next round re-plans them, on the round's time base
+            self.reservations[rid] = moved_on(c.schedule_xy, -dt / self.cfg.step_s)
+        self.stats.vetted += len(out)
+        return out
 
     def retreat_target(self, robot_id: str) -> tuple[float, float] | None:
         """Where a yielding robot is headed (None: it is not yielding)."""

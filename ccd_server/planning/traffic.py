@@ -6,11 +6,11 @@ leave a goal would make it ``goal_lethal``. ``ccd_server.fleet.FleetCoordinator`
 paths into a schedule without conflicts (priorities, space-time reservations, yielding,
 deadlock resolution; docs/FLEET.md). This module is the glue between the two:
 
-- every ``fleet.step_s`` (and whenever a robot's own plan changed) it builds the coordinator's
+- every ``fleet.round_interval_s`` (default ``fleet.step_s``; and whenever a robot's own plan changed) it builds the coordinator's
   members from the tracks (a robot's remaining path, or none for a parked or stuck robot) and
-  takes the clearances back; a pass whose one new plan is a reroute around an obstacle sends it
-  before the round when the last round's schedules let it drive on without waiting
-  (``FleetCoordinator.vet``), and the round follows in the next pass;
+  takes the clearances back; a pass whose new plans are reroutes around an obstacle sends them
+  before the round when the last round's schedules let them drive on, or up to a hold point,
+  clear of every other robot (``FleetCoordinator.vet``), and the round follows in the next pass;
 - it turns a clearance into a message only when the robot must change what it drives: its own
   plan again (``map_changed``) once nothing holds it, a hold point (``wait``) or a retreat
   (``yield``) with ``final`` False; a hold point is re-sent when it moves back (at once) or
@@ -95,32 +95,43 @@ class Traffic:
     def _members(self, nav: Navigator) -> list[FleetMember]:
         return [self._member(nav, tr) for tr in nav.robots.values() if tr.pose is not None]
 
-    def _vetted(self, nav: Navigator, fresh: dict[str, PathMsg], now: float) -> bool:
-        """A pass whose one new plan is a reroute: let it go between rounds when the last
-        round's schedules allow it (``FleetCoordinator.vet``); the next pass runs the round."""
-        (rid,) = fresh
-        tr = nav.robots[rid]  # a new plan was searched from its pose
-        c = self.coordinator.vet(self._member(nav, tr), [t.robot_id for t in nav.robots.values()
-                                                           if t.pose is not None], now)
-        if c is None:
-            return False
-        self.clearances[rid] = c
-        tr.blocked_by = ()
-        tr.waiting_since = None
-        tr.phase = RobotPhase.MOVING
-        return True
+    def _vetted(self, nav: Navigator, fresh: dict[str, PathMsg], now: float,
+                map_version: int) -> dict[str, PathMsg] | None:
+        """A pass whose new plans are reroutes: let them go between rounds when the last round's
+        schedules allow it (``FleetCoordinator.vet``), each as its plan or, when it must wait
+        for another robot, as a hold short of that; the next pass runs the round. None: the
+        round decides now."""
+        members = [self._member(nav, nav.robots[rid]) for rid in fresh]  # searched from their poses
+        cs = self.coordinator.vet(members, [t.robot_id for t in nav.robots.values() if t.pose is not None], now)
+        if cs is None:
+            return None
+        out: dict[str, PathMsg] = {}
+        for rid, c in cs.items():
+            tr = nav.robots[rid]
+            self.clearances[rid] = c
+            self._note_waiting(nav, tr, c, now)
+            if c.instruction == Instruction.GO and c.final:
+                tr.blocked_by = ()
+                tr.phase = RobotPhase.MOVING
+                out[rid] = fresh[rid]
+            else:
+                tr.blocked_by = tuple(c.blocked_by)
+                tr.phase = RobotPhase.WAITING if c.instruction == Instruction.WAIT else RobotPhase.MOVING
+                out[rid] = nav.hold_message(tr, c.path_xy, PlanReason.WAIT, _waiting_for(c), now, map_version)
+        return out
 
     def dispatch(self, nav: Navigator, fresh: dict[str, PathMsg], now: float,
                  map_version: int, *, reroute: bool = False) -> dict[str, PathMsg]:
         """The messages to send this tick: ``fresh`` (the robots' own new plans) as the fleet
         allows them, plus holds, yields and releases; every one guarded. ``reroute``: ``fresh``
-        is robots' way around an obstacle; one of them may go before the round (``_vetted``)."""
+        is robots' ways around an obstacle; they may go before the round (``_vetted``)."""
         fc = self.cfg.fleet
-        if not fresh and not self._round_owed and now - self.last_round_t < fc.step_s:
+        if not fresh and not self._round_owed and now - self.last_round_t < self.coordinator.round_interval_s:
             return fresh
-        if reroute and len(fresh) == 1 and self._vetted(nav, fresh, now):
-            self._round_owed = True  # the round re-plans it in its place, next pass
-            return {rid: self._guarded(nav, rid, msg, now, map_version) for rid, msg in fresh.items()}
+        vetted = self._vetted(nav, fresh, now, map_version) if reroute and fresh else None
+        if vetted is not None:
+            self._round_owed = True  # the round re-plans them in their places, next pass
+            return {rid: self._guarded(nav, rid, msg, now, map_version) for rid, msg in vetted.items()}
         self._round_owed = False
         self.last_round_t = now
         members = self._members(nav)
