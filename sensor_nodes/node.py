@@ -462,17 +462,24 @@ class SensorNode:
 
     # ---- the loop ------------------------------------------------------------------------------
     def tick(self, now: float | None = None) -> int:
-        """One round: apply queued messages, advance the world, publish all hosted readings."""
+        """One round: apply queued messages, advance the world, publish all hosted readings.
+
+        The readings and the world's events are stamped when the sonars ping, after the
+        queued messages: 40 robot poses a round took a warehouse node 7 ms, which a stamp taken
+        before them would have counted as the readings' way to the CCD. ``now`` (tests) is
+        both."""
+        clock = now is None
         now = time.time() if now is None else now
-        t = self.scenario_time(now)
         self.apply_inbox(now)
         self._apply_bodies(self._bodies.expire(now))  # silent robots leave the world
+        ping = time.time() if clock else now
+        t = self.scenario_time(ping)
         with self._world_lock:
             events = self.world.advance(t)
-            geometry = self.world.geometry(robots=self._bodies.driven_on(now))
+            geometry = self.world.geometry(robots=self._bodies.driven_on(ping))
         for ev in events:
             msg = WorldEvent(node_id=self.node_id, obstacle_id=ev.obstacle_id, op=ev.op,
-                             scenario_t=float(ev.t), stamp=now)
+                             scenario_t=float(ev.t), stamp=ping)
             self._put(self._events_pub, msg.to_bytes())
             log.info("%s: t=%.2fs obstacle %s %s", self.node_id, t, ev.obstacle_id, ev.op)
         if events:
@@ -484,10 +491,10 @@ class SensorNode:
         seqs = self.seq[sent]
         self.seq[sent] += 1
         ranges = readings.ranges[readings.sent]
-        stamps = np.full(sent.size, now)
+        stamps = np.full(sent.size, ping)
         for batch in self.batches(ids, seqs, stamps, ranges, sent):
             pub = self._publisher if batch.route == UNTILED else self._tile_publisher(batch.key)
-            self._transmit(pub, batch, now)
+            self._transmit(pub, batch, ping)
             self.counters.batches_sent += 1
         self.counters.readings_sent += int(sent.size)
         self.counters.rounds += 1

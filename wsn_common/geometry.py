@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+import math
+
 import functools
 from dataclasses import dataclass
 
@@ -104,6 +106,13 @@ class Grid:
     def cell_at(self, x, y):
         """Cell ID containing world point(s) (x, y); points on the far edges belong inside, points
         outside the area raise ``PlanningError``."""
+        if np.ndim(x) == 0 and np.ndim(y) == 0:  # one point: plain floats (a node places 400 poses a second)
+            xf, yf = float(x), float(y)
+            if not (0.0 <= xf <= self.width_m and 0.0 <= yf <= self.height_m):
+                raise PlanningError("point outside the area")
+            col = min(int(xf / self.cell_m), self.n_cell_cols - 1)
+            row = min(int((self.height_m - yf) / self.cell_m), self.n_cell_rows - 1)
+            return row * self.n_cell_cols + col + 1
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         if np.any((x < 0) | (x > self.width_m) | (y < 0) | (y > self.height_m)):
@@ -119,6 +128,11 @@ class Grid:
     # ---- fine raster ------------------------------------------------------------------------
     def point_index(self, x, y):
         """Raster (row, col) of the point(s) nearest world (x, y), clipped into the raster."""
+        if np.ndim(x) == 0 and np.ndim(y) == 0:  # one point: plain floats (every pose, every plan)
+            rows, cols = self.shape
+            j0 = math.floor(float(x) / self.resolution_m)
+            i0 = math.floor((self.height_m - float(y)) / self.resolution_m)
+            return min(max(i0, 0), rows - 1), min(max(j0, 0), cols - 1)
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
         rows, cols = self.shape

@@ -71,19 +71,23 @@ def robot_echo_range(
     if stamps is None:
         moving = moving.copy()
         moving[:, 3:5] = 0.0  # no reading times: nowhere to carry a disc to
-    echo = ~np.isnan(ranges)
     sx, sy = sensors.x_m[index], sensors.y_m[index]
     reach = sensors.max_range_m[index]
-    for disc in moving:
-        x0, y0, r = disc[0], disc[1], disc[2]
-        travel = float(np.hypot(disc[3], disc[4])) * horizon_s
-        near = np.flatnonzero(echo & (np.hypot(sx - x0, sy - y0) <= reach + r + margin_m + travel))
-        if near.size == 0:
-            continue
-        if travel > 0 and stamps is not None:
+    travel = np.hypot(moving[:, 3], moving[:, 4]) * horizon_s
+    # which readings each disc may explain, all discs at once (a loop of 20 discs over 5,000
+    # readings each cost a tile worker 3 ms a round): echoes whose sensor reaches the disc
+    # wherever its motion carries it
+    echo = np.flatnonzero(~np.isnan(ranges))
+    reach_to = np.hypot(sx[echo, None] - moving[None, :, 0], sy[echo, None] - moving[None, :, 1])
+    within = reach_to <= reach[echo, None] + (moving[:, 2] + margin_m + travel)[None, :]
+    for j in np.flatnonzero(within.any(axis=0)):
+        disc = moving[j]
+        r = disc[2]
+        near = echo[within[:, j]]
+        if travel[j] > 0 and stamps is not None:
             cx, cy = carried_centres(disc, stamps[near], horizon_s)
         else:
-            cx, cy = x0, y0
+            cx, cy = disc[0], disc[1]
         to_centre = np.hypot(sx[near] - cx, sy[near] - cy)
         i = index[near]
         expected = first_hit_circles(sensors.x_m[i], sensors.y_m[i], sensors.heading_rad[i],

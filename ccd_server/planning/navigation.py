@@ -111,6 +111,8 @@ class RobotTrack:
     waiting_since: float | None = None  # CCD time it began to wait on other robots
     avoid: dict[str, float] = field(default_factory=dict)  # robots it routes around, until CCD time
     new_plan_t: float = -1e18  # CCD time of its last new plan (not a refresh)
+    off_plan_at: tuple | None = None  # (way, x, y) of the last off_plan answer, and the answer
+    off_plan_was: bool = False
     motion: Motion | None = None  # its newest pose and velocity, for the echo filter
 
     @property
@@ -272,9 +274,13 @@ class Navigator:
         may cross an obstacle."""
         if tr.pose is None or tr.drive_path is None or len(tr.drive_path) == 0:
             return False
-        r, c = self.grid.point_index(tr.pose.x, tr.pose.y)
-        d_pts = float(np.hypot(tr.drive_path[:, 0] - r, tr.drive_path[:, 1] - c).min())
-        return d_pts * self.grid.resolution_m > max(0.5 * tr.radius_m, 2 * self.grid.resolution_m)
+        key = (id(tr.drive_path), tr.pose.x, tr.pose.y)  # asked up to three times a pose
+        if tr.off_plan_at != key:
+            r, c = self.grid.point_index(tr.pose.x, tr.pose.y)
+            d2 = ((tr.drive_path[:, 0] - r) ** 2 + (tr.drive_path[:, 1] - c) ** 2).min()
+            lim_pts = max(0.5 * tr.radius_m, 2 * self.grid.resolution_m) / self.grid.resolution_m
+            tr.off_plan_at, tr.off_plan_was = key, bool(d2 > lim_pts * lim_pts)
+        return tr.off_plan_was
 
     def avoid_robots(self, tr: RobotTrack, robot_ids: list[str], now: float) -> None:
         """Deadlock resolution (``traffic``): ``tr`` routes around these robots, which hold it
