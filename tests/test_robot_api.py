@@ -229,7 +229,8 @@ def test_a_new_ccd_hears_join_and_goal_at_once_after_the_followed_one_went(netwo
     assert lk.following.followed == "new"
 
 
-def test_stale_plans_bring_the_goal_back_at_most_every_goal_resend_s(network, link, clock):
+def _following_plan_1(network, link, clock):
+    """A link with a goal that took plan 1 of a CCD stamping by ``clock``; and the clock's time then."""
     ccd = PlayedCcd(network, clock=clock)
     lk = link()
     t0 = clock.t
@@ -237,6 +238,11 @@ def test_stale_plans_bring_the_goal_back_at_most_every_goal_resend_s(network, li
     ccd.plan(1)
     network.settle()
     lk.tick()
+    return ccd, lk, t0
+
+
+def test_stale_plans_bring_the_goal_back_at_most_every_goal_resend_s(network, link, clock):
+    ccd, lk, t0 = _following_plan_1(network, link, clock)
     sent_at = []
     for k in range(1, 31):  # 3 s in steps of 0.1 s, no keep-alive
         clock.t = t0 + k / 10
@@ -264,13 +270,7 @@ def test_a_keep_alive_sent_before_a_silence_does_not_revive_a_stale_plan(network
     """A CCD paused by its host delivers what it had queued when it resumes: a keep-alive
     stamped before the pause, arriving after the plan went stale, leaves it stale (the robot
     stays stopped); the resumed CCD's own keep-alive makes it valid again."""
-    ccd = PlayedCcd(network, clock=clock)
-    lk = link()
-    t0 = clock.t
-    lk.set_goal(x=1.5, y=0.5)
-    ccd.plan(1)
-    network.settle()
-    lk.tick()
+    ccd, lk, t0 = _following_plan_1(network, link, clock)
     queued = clock.t  # the CCD queues a keep-alive here, then is paused
     clock.t = t0 + 1.5
     lk.tick()

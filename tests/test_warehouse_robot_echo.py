@@ -42,9 +42,9 @@ def _patch():
         "world": cfg.world.model_copy(update={"obstacles": []})})
 
 
-def _unsafe_near_robot(cfg, rounds: int, disc_late_rounds: int = 0) -> int:
-    """The most unsafe points 0.7 m around the robot over ``rounds`` rounds after it arrived
-    (its disc reaching the map ``disc_late_rounds`` rounds after its body reached the sonars)."""
+def _sensed_patch(cfg):
+    """A map core whose one node hosts every sonar of ``cfg``, its grid, an empty world and the
+    sonar simulator: the in-process sensing of the tests below."""
     core = MapCore(cfg, with_baselines=False)
     s = core.sensors
     core.on_node_alive("n0")
@@ -53,8 +53,14 @@ def _unsafe_near_robot(cfg, rounds: int, disc_late_rounds: int = 0) -> int:
                    heading_rad=float(s.heading_rad[i]), aperture_deg=float(np.rad2deg(s.aperture_rad[i])),
                    max_range_m=float(s.max_range_m[i])) for i in range(len(s))]))
     grid = Grid.from_config(cfg.area)
-    world = World(cfg.world, grid)
-    sonar = SonarSimulator(s, cfg.sensor_model, 7)
+    return core, grid, World(cfg.world, grid), SonarSimulator(s, cfg.sensor_model, 7)
+
+
+def _unsafe_near_robot(cfg, rounds: int, disc_late_rounds: int = 0) -> int:
+    """The most unsafe points 0.7 m around the robot over ``rounds`` rounds after it arrived
+    (its disc reaching the map ``disc_late_rounds`` rounds after its body reached the sonars)."""
+    core, grid, world, sonar = _sensed_patch(cfg)
+    s = core.sensors
     radius = cfg.robot.radius_m
     worst = 0
     for k in range(cfg.aggregation.window_readings + rounds):
@@ -109,16 +115,8 @@ def _dark_around_driving_robot(cfg, relay_lag_s: float, drive_s: float = 5.0) ->
     (``RobotBodies``, driven on between them), and the echo filter's disc is its newest pose
     ``relay_lag_s`` before each round (the coordinator's relay), carried as the CCD carries it."""
     cfg = cfg.model_copy(update={"area": cfg.area.model_copy(update={"width_m": 10.0})})
-    core = MapCore(cfg, with_baselines=False)
+    core, grid, world, sonar = _sensed_patch(cfg)
     s = core.sensors
-    core.on_node_alive("n0")
-    core.on_announcement(SensorAnnouncement(node_id="n0", stamp=0.0, sensors=[
-        SensorInfo(id=int(s.ids[i]), x_m=float(s.x_m[i]), y_m=float(s.y_m[i]),
-                   heading_rad=float(s.heading_rad[i]), aperture_deg=float(np.rad2deg(s.aperture_rad[i])),
-                   max_range_m=float(s.max_range_m[i])) for i in range(len(s))]))
-    grid = Grid.from_config(cfg.area)
-    world = World(cfg.world, grid)
-    sonar = SonarSimulator(s, cfg.sensor_model, 7)
     bodies = RobotBodies.from_config(cfg)
     radius, rate = cfg.robot.radius_m, cfg.nodes.rate_hz
     t_arrive = 1.0 + cfg.aggregation.window_readings / rate  # the map is warm: the robot arrives
