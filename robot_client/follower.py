@@ -98,8 +98,8 @@ class PlanOrder:
     how much later it came than the quickest of the last ``DELAY_WINDOW`` messages of that epoch
     (the sender's clock offset cancels out). Keep-alives a CCD queued just before it was paused
     and delivered after it resumed, seconds old, therefore do not bring a stale plan back to
-    life (the chaos soak's ``moving_without_plan``: a robot drove on for a second before the
-    resumed CCD had said anything new).
+    life (a robot drove on for a second before the resumed CCD had said anything new: the
+    chaos soak's ``moving_without_plan``, most likely).
     """
 
     DELAY_WINDOW = 32  # messages (refreshes every stale_plan_s / 3: 10-30 s of them)

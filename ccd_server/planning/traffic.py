@@ -125,7 +125,6 @@ class Traffic:
         """The messages to send this tick: ``fresh`` (the robots' own new plans) as the fleet
         allows them, plus holds, yields and releases; every one guarded. ``reroute``: ``fresh``
         is robots' ways around an obstacle; they may go before the round (``_vetted``)."""
-        fc = self.cfg.fleet
         if not fresh and not self._round_owed and now - self.last_round_t < self.coordinator.round_interval_s:
             return fresh
         vetted = self._vetted(nav, fresh, now, map_version) if reroute and fresh else None
