@@ -43,7 +43,7 @@ from enum import StrEnum
 
 from wsn_common.config import ScenarioConfig
 from wsn_common.protocol import FleetState
-from wsn_common.robot_motion import Motion, next_motion
+from wsn_common.robot_motion import JUMP_SPEED_FACTOR, Motion, next_motion
 
 
 class RadiusSource(StrEnum):
@@ -129,7 +129,7 @@ class RobotBodies:
     def from_config(cls, cfg: ScenarioConfig) -> RobotBodies:
         return cls(default_radius_m=cfg.robot.radius_m, max_radius_m=cfg.ccd.max_robot_radius_m,
                    timeout_s=cfg.ccd.robot_timeout_s, motion_horizon_s=cfg.nodes.robot_motion_horizon_s,
-                   max_speed_mps=2.0 * cfg.robot.max_speed_mps)
+                   max_speed_mps=JUMP_SPEED_FACTOR * cfg.robot.max_speed_mps)
 
     # ---- views --------------------------------------------------------------------------------
     def placed(self) -> dict[str, tuple[float, float, float]]:

@@ -13,9 +13,8 @@
 
 from __future__ import annotations
 
-import math
-
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from wsn_common.config import AreaConfig, Shape
 from wsn_common.errors import ConfigError, MessageError
+from wsn_common.robot_motion import as_moving_discs
 
 PROTOCOL_VERSION = 1
 NODE_ID_PATTERN = r"^[A-Za-z0-9_\-]{1,64}$"
@@ -466,9 +467,9 @@ class RobotDiscs(Message):
     def rows(self) -> np.ndarray:
         """``(m, 6)`` rows ``(x, y, radius, vx, vy, pose_stamp)`` (standing discs: zero velocity)."""
         d = np.asarray(self.discs, dtype=np.float64).reshape(-1, 3)
-        m = (np.asarray(self.motions, dtype=np.float64).reshape(-1, 3) if self.motions is not None
-             else np.zeros((len(d), 3)))
-        return np.hstack([d, m])
+        if self.motions is None:
+            return as_moving_discs(d)
+        return np.hstack([d, np.asarray(self.motions, dtype=np.float64).reshape(-1, 3)])
 
 
 class TileSummary(Message):

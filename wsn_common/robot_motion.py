@@ -11,9 +11,9 @@ around it (docs/WAREHOUSE.md, finding 11).
 So a robot's disc is carried to the time of each reading at the velocity of its last two poses.
 The sensor-node simulator moves its robots the same way between poses, as a real robot moves.
 
-- A velocity needs two poses at most ``max_gap_s`` apart and at most ``max_speed_mps``.
-  Otherwise it is zero: a robot heard again after a silence, or one that jumped, is not
-  assumed to move.
+- A velocity needs two poses at most ``max_gap_s`` apart and at most ``max_speed_mps``
+  (callers pass ``JUMP_SPEED_FACTOR`` times the robot's speed). Otherwise it is zero: a robot
+  heard again after a silence, or one that jumped, is not assumed to move.
 - A disc is carried at most ``horizon_s`` either way from its pose's stamp.
 - Stamps are the robots' clocks (poses) and the nodes' (readings). The protocol already
   requires both to agree with the CCD's (docs/PROTOCOL.md §4 and §7).
@@ -25,6 +25,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
+JUMP_SPEED_FACTOR = 2.0
+"""Two poses further apart than this many times the robot's speed allows are a jump, not motion."""
 
 
 @dataclass(frozen=True)
@@ -81,4 +84,4 @@ def as_moving_discs(discs: np.ndarray) -> np.ndarray:
     return np.hstack([d, np.zeros((len(d), 3))])
 
 
-__all__ = ["Motion", "next_motion", "carried_centres", "as_moving_discs"]
+__all__ = ["JUMP_SPEED_FACTOR", "Motion", "next_motion", "carried_centres", "as_moving_discs"]

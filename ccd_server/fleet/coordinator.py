@@ -187,14 +187,14 @@ class FleetCoordinator:
         if (not members or not 0.0 <= dt < 2.0 * self.round_interval_s
                 or any(o not in self.reservations for o in robot_ids)):
             return None
-        fresh = {m.robot_id: m for m in members}
+        rerouted = {m.robot_id for m in members}
         for m in members:
             tr = self._tracks.get(m.robot_id)
             if m.parked or m.path_xy is None or tr is None or tr.precedence or tr.retreat_target is not None:
                 return None
         table = ReservationTable(self.n_steps, capacity=len(self.reservations) + len(members))
         for oid, sched in self.reservations.items():
-            if oid not in fresh:
+            if oid not in rerouted:
                 table.add(oid, moved_on(sched, dt / self.cfg.step_s), self._radii[oid])
         rank = {rid: k for k, rid in enumerate(self.order)}
         out: dict[str, Clearance] = {}

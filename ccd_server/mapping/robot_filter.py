@@ -68,12 +68,10 @@ def robot_echo_range(
     if discs.size == 0 or index.size == 0:
         return explained
     moving = as_moving_discs(discs)
-    if stamps is None:
-        moving = moving.copy()
-        moving[:, 3:5] = 0.0  # no reading times: nowhere to carry a disc to
     sx, sy = sensors.x_m[index], sensors.y_m[index]
     reach = sensors.max_range_m[index]
-    travel = np.hypot(moving[:, 3], moving[:, 4]) * horizon_s
+    # without the readings' times there is nowhere to carry a disc to: it stands at its pose
+    travel = np.hypot(moving[:, 3], moving[:, 4]) * horizon_s if stamps is not None else np.zeros(len(moving))
     # which readings each disc may explain, all discs at once (a loop of 20 discs over 5,000
     # readings each cost a tile worker 3 ms a round): echoes whose sensor reaches the disc
     # wherever its motion carries it
@@ -84,7 +82,7 @@ def robot_echo_range(
         disc = moving[j]
         r = disc[2]
         near = echo[within[:, j]]
-        if travel[j] > 0 and stamps is not None:
+        if stamps is not None and travel[j] > 0:
             cx, cy = carried_centres(disc, stamps[near], horizon_s)
         else:
             cx, cy = disc[0], disc[1]

@@ -51,7 +51,7 @@ from wsn_common.gridsearch import IncrementalPlanner, NoPath, Plan, path_cost, p
 from wsn_common.protocol import (FleetRobot, Goal, NoPathDetail, PathMsg, PlanReason, Pose, RobotDescription,
                                  RobotPhase)
 from wsn_common.regions import DirtyRegion
-from wsn_common.robot_motion import Motion, next_motion
+from wsn_common.robot_motion import JUMP_SPEED_FACTOR, Motion, next_motion
 
 NO_PATH_COST = -1.0  # the cost field of a no_path message (JSON has no infinity)
 
@@ -274,12 +274,13 @@ class Navigator:
         may cross an obstacle."""
         if tr.pose is None or tr.drive_path is None or len(tr.drive_path) == 0:
             return False
-        key = (id(tr.drive_path), tr.pose.x, tr.pose.y)  # asked up to three times a pose
-        if tr.off_plan_at != key:
+        at = tr.off_plan_at  # asked up to three times a pose; the way itself, not its id (reused)
+        if at is None or at[0] is not tr.drive_path or at[1:] != (tr.pose.x, tr.pose.y):
             r, c = self.grid.point_index(tr.pose.x, tr.pose.y)
             d2 = ((tr.drive_path[:, 0] - r) ** 2 + (tr.drive_path[:, 1] - c) ** 2).min()
             lim_pts = max(0.5 * tr.radius_m, 2 * self.grid.resolution_m) / self.grid.resolution_m
-            tr.off_plan_at, tr.off_plan_was = key, bool(d2 > lim_pts * lim_pts)
+            tr.off_plan_at = (tr.drive_path, tr.pose.x, tr.pose.y)
+            tr.off_plan_was = bool(d2 > lim_pts * lim_pts)
         return tr.off_plan_was
 
     def avoid_robots(self, tr: RobotTrack, robot_ids: list[str], now: float) -> None:
@@ -339,7 +340,8 @@ class Navigator:
         tr.pose = pose
         speed = tr.max_speed_mps if tr.max_speed_mps is not None else self.cfg.robot.max_speed_mps
         tr.motion = next_motion(tr.motion, pose.x, pose.y, pose.stamp,
-                                max_gap_s=self.cfg.ccd.robot_disc_horizon_s, max_speed_mps=2.0 * speed)
+                                max_gap_s=self.cfg.ccd.robot_disc_horizon_s,
+                                max_speed_mps=JUMP_SPEED_FACTOR * speed)
         if now is not None:
             tr.last_heard_t = now
         self._apply_overlays(tr)

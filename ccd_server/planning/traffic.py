@@ -109,16 +109,24 @@ class Traffic:
         for rid, c in cs.items():
             tr = nav.robots[rid]
             self.clearances[rid] = c
-            self._note_waiting(nav, tr, c, now)
-            if c.instruction == Instruction.GO and c.final:
-                tr.blocked_by = ()
-                tr.phase = RobotPhase.MOVING
+            if self._take(nav, tr, c, now):
                 out[rid] = fresh[rid]
-            else:
-                tr.blocked_by = tuple(c.blocked_by)
-                tr.phase = RobotPhase.WAITING if c.instruction == Instruction.WAIT else RobotPhase.MOVING
+            else:  # vet never yields: a hold short of another robot's way
                 out[rid] = nav.hold_message(tr, c.path_xy, PlanReason.WAIT, _waiting_for(c), now, map_version)
         return out
+
+    def _take(self, nav: Navigator, tr: RobotTrack, c: Clearance, now: float) -> bool:
+        """The track follows its clearance (who holds it, its phase, how long it has waited);
+        True when the clearance lets it drive its own plan to the goal."""
+        self._note_waiting(nav, tr, c, now)
+        if c.instruction == Instruction.GO and c.final:
+            tr.blocked_by = ()
+            tr.phase = RobotPhase.MOVING
+            return True
+        tr.blocked_by = tuple(c.blocked_by)
+        tr.phase = {Instruction.YIELD: RobotPhase.YIELDING, Instruction.WAIT: RobotPhase.WAITING}.get(
+            c.instruction, RobotPhase.MOVING)
+        return False
 
     def dispatch(self, nav: Navigator, fresh: dict[str, PathMsg], now: float,
                  map_version: int, *, reroute: bool = False) -> dict[str, PathMsg]:
@@ -150,17 +158,11 @@ class Traffic:
             if tr.parked or not isinstance(tr.plan, Plan) or tr.phase == RobotPhase.NO_PATH:
                 tr.blocked_by = ()
                 continue
-            self._note_waiting(nav, tr, c, now)
-            if c.instruction == Instruction.GO and c.final:
-                tr.blocked_by = ()
-                tr.phase = RobotPhase.MOVING
+            if self._take(nav, tr, c, now):
                 if rid not in out and tr.sent_kind != PLAN:
                     out[rid] = nav.plan_message(tr, PlanReason.MAP_CHANGED, now, map_version)
                 continue
             kind = YIELD if c.instruction == Instruction.YIELD else HOLD
-            tr.blocked_by = tuple(c.blocked_by)
-            tr.phase = {Instruction.YIELD: RobotPhase.YIELDING, Instruction.WAIT: RobotPhase.WAITING}.get(
-                c.instruction, RobotPhase.MOVING)
             if rid in out or kind != tr.sent_kind or self._hold_moved(tr, c.path_xy):
                 reason = PlanReason.YIELD if kind == YIELD else PlanReason.WAIT
                 out[rid] = nav.hold_message(tr, c.path_xy, reason, _waiting_for(c), now, map_version)
