@@ -510,6 +510,48 @@ def test_reroutes_of_several_robots_in_one_pass_go_out_before_the_fleet_round():
     assert fleet.stats.rounds == rounds + 1
 
 
+def test_a_robot_held_within_the_tolerance_of_its_goal_is_sent_its_own_plan_to_finish():
+    """A hold point can lie within robot.waypoint_tolerance_m of the goal: the CCD then counts
+    the robot arrived (parked, no longer dispatched by the fleet) while its client waits at the
+    hold. The CCD sends its own final plan, once (a warehouse robot waited 108 s)."""
+    nav = navigator()
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    only(nav.due(0.0, 1))
+    tr = nav.robots["a"]
+    near = (GOAL[0] - 0.5 * CFG.robot.waypoint_tolerance_m, GOAL[1])
+    hold = nav.hold_message(tr, np.asarray([near]), PlanReason.WAIT, "waiting for b", 1.0, 1)
+    assert not hold.final
+    nav.set_pose("a", Pose(x=near[0], y=near[1], stamp=2.0), now=2.0)
+    msg = only(nav.due(2.0, 1))
+    assert msg.final and msg.reason == PlanReason.MAP_CHANGED
+    assert np.allclose(msg.waypoints[-1], GOAL) and tr.parked
+    assert [m.reason for _, m in nav.due(2.01, 1)] in ([], [PlanReason.REFRESH])  # once
+
+
+def test_with_a_reroute_cap_the_nearest_obstacle_goes_first_and_the_other_in_the_next_pass():
+    """planner.max_reroutes_per_pass 1: two plans blocked by one change; the robot whose obstacle
+    is nearer is searched and sent in that pass, the other stays marked and goes in the next."""
+    cfg = config_from_dict({"area": {"width_m": 1.5, "height_m": 1.0},
+                            "planner": {"max_reroutes_per_pass": 1}})
+    nav = navigator(cfg=cfg)
+    nav.set_pose("b", Pose(x=0.2, y=0.2, stamp=0.0), now=0.0)
+    nav.set_goal("a", Goal(x=GOAL[0], y=GOAL[1]), now=0.0)
+    nav.set_goal("b", Goal(x=1.3, y=0.2), now=0.0)  # parallel to a, along the bottom
+    nav.due(0.0, 1)
+    S, U = free_map()
+    S[box(0.9, 0.45, 1.0, 0.55)] = 0.0  # across a's straight plan, 0.7 m ahead
+    S[box(0.5, 0.15, 0.6, 0.25)] = 0.0  # across b's, 0.3 m ahead: nearer
+    change_map(nav, S, U)
+    t = 0.5 * cfg.fleet.step_s
+    first = dict(nav.due(t, 2))
+    assert set(first) == {"b"} and first["b"].reason in (PlanReason.MAP_CHANGED, PlanReason.WAIT)
+    assert nav.last_pass.reroutes == 1 and nav.last_pass.reroutes_deferred == 1
+    assert nav.robots["a"].dirty and nav.robots["a"].touched_corridor  # still marked
+    second = dict(nav.due(t + 0.001, 2))  # before the rate bound: only a reroute would replan a
+    assert "a" in second and second["a"].reason in (PlanReason.MAP_CHANGED, PlanReason.WAIT)
+    assert nav.last_pass.reroutes_deferred == 0
+
+
 def test_the_darkness_under_another_moving_robot_is_no_obstacle_on_the_way_but_beside_it_is():
     """With fleet coordination, a robot driving across another one's way is in its schedule,
     not its map: the dark map under that robot's body (the sensors cannot see under it) does not

@@ -253,8 +253,14 @@ class PlannerConfig(_Model):
                                 "obstacle on the plan is replanned around at once)")
     max_bounded_replans_per_pass: int = Field(
         4, ge=1, description="robots replanned at the rate bound in one navigation pass, longest waiting "
-                             "first; the others wait for the next pass (obstacles on a plan never wait; new goals "
-                             "wait only behind a reroute): 20 robots due in the same pass held it for 60 ms")
+                             "first; the others wait for the next pass (obstacles on a plan wait only as "
+                             "max_reroutes_per_pass says; new goals wait only behind a reroute): 20 robots due in "
+                             "the same pass held it for 60 ms")
+    max_reroutes_per_pass: int = Field(
+        0, ge=0, description="robots rerouted around an obstacle on their plan in one navigation pass, the "
+                             "nearest obstacle first; the others are rerouted in the passes right after "
+                             "(0: all in the pass that saw them): a warehouse pass that searched nine robots "
+                             "sent each of them its way only after all nine searches")
     corridor_m: float = Field(0.1, ge=0, description="map changes this close to the path replan")
     own_body_margin_m: float = Field(
         0.05, ge=0, description="map points within robot radius + this of the robot are its own body"

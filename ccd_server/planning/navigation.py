@@ -130,6 +130,7 @@ class PassWork:
     group (a group after one that sent a plan is not searched: 0) and the fleet's dispatch."""
 
     reroutes: int = 0
+    reroutes_deferred: int = 0  # hit robots left for the next pass (planner.max_reroutes_per_pass)
     new_goals: int = 0
     repairs: int = 0
     replan_ms: float = 0.0
@@ -260,13 +261,16 @@ class Navigator:
         if tr.parked != was:
             self._others_changed(tr)
 
-    def _check_arrival(self, tr: RobotTrack) -> None:
-        """A robot at its goal is parked: an obstacle for the others until its next goal."""
+    def _check_arrival(self, tr: RobotTrack) -> bool:
+        """A robot at its goal is parked: an obstacle for the others until its next goal. True
+        when it arrived just now."""
         if tr.pose is None or tr.goal_xy is None or tr.parked:
-            return
+            return False
         if np.hypot(tr.pose.x - tr.goal_xy[0], tr.pose.y - tr.goal_xy[1]) <= self.cfg.robot.waypoint_tolerance_m:
             tr.blocked_by = ()
             self._set_phase(tr, RobotPhase.ARRIVED)
+            return True
+        return False
 
     def off_plan(self, tr: RobotTrack) -> bool:
         """Whether the robot stands farther than half its radius (at least two raster points)
@@ -543,7 +547,7 @@ class Navigator:
         pc = self.cfg.planner
         refresh_s = self.cfg.robot.stale_plan_s / 3.0
         fresh: dict[str, PathMsg] = {}
-        hit: list[RobotTrack] = []
+        hits: list[tuple[float, RobotTrack]] = []  # (metres to the obstacle, track)
         new_goals: list[RobotTrack] = []
         bounded: list[RobotTrack] = []
         for tr in self.robots.values():
@@ -553,17 +557,23 @@ class Navigator:
                 continue
             # the rate bound waits for nothing on the current path: an obstacle on it is
             # replanned around in the pass that brought it
-            if self._path_hit(tr):
-                hit.append(tr)
+            ahead_m = self._path_hit(tr)
+            if ahead_m is not None:
+                hits.append((ahead_m, tr))
             elif tr.new_goal:
                 new_goals.append(tr)
             elif now - tr.last_plan_t >= pc.replan_min_interval_s:
                 bounded.append(tr)
         bounded.sort(key=lambda t: t.last_plan_t)  # the longest waiting first; the rest next pass
+        # the nearest obstacle first: a robot searched after eight others got its way 70 ms late;
+        # with a cap, the rest stay marked (dirty, corridor touched) and go in the passes after
+        hits.sort(key=lambda h: h[0])
+        cap = pc.max_reroutes_per_pass or len(hits)
+        hit = [tr for _, tr in hits[:cap]]
         # each group only in a pass the groups before it sent nothing in: a reroute goes out
         # first, a new goal's whole search (~20 ms on the warehouse's 500 x 500 raster) waits a
         # pass behind it, and the bounded repairs wait behind both
-        work = PassWork()
+        work = PassWork(reroutes_deferred=len(hits) - len(hit))
         sent_by = ""  # the group whose searches made the fresh plans
         t0 = time.perf_counter()
         for name, group in (("reroutes", hit), ("new_goals", new_goals),
@@ -576,14 +586,21 @@ class Navigator:
                 msg = self._replan(tr, now, map_version)
                 if msg is not None:
                     fresh[tr.robot_id] = msg
+        settled: dict[str, PathMsg] = {}
         for tr in self.robots.values():
-            self._check_arrival(tr)
+            if self._check_arrival(tr) and tr.sent_kind != PLAN and isinstance(tr.plan, Plan):
+                # it stopped at a hold or retreat point within the tolerance of its goal: the
+                # fleet no longer dispatches a parked robot, so its own plan (final, the last
+                # few cm) goes now, or its client would wait at the hold for ever (a warehouse
+                # robot did, 108 s); not through the fleet, which would hold it again
+                settled[tr.robot_id] = self._message(tr, PlanReason.MAP_CHANGED, now, map_version)
         t1 = time.perf_counter()
         work.replan_ms = (t1 - t0) * 1e3
         if self.cfg.fleet.enabled:
             fresh = self.traffic.dispatch(self, fresh, now, map_version,
                                           reroute=bool(fresh) and sent_by == "reroutes")
             work.fleet_ms = (time.perf_counter() - t1) * 1e3
+        fresh.update(settled)
         self.last_pass = work
         out = list(fresh.items())
         for tr in self.robots.values():
@@ -595,23 +612,28 @@ class Navigator:
                 out.append((tr.robot_id, m))
         return out
 
-    def _path_hit(self, tr: RobotTrack) -> bool:
+    def _path_hit(self, tr: RobotTrack) -> float | None:
         """A change touched the corridor of the robot's plan and what is left of its way (the
         points its waypoints' segments cross, not the raster path they were cut from) now
         crosses a lethal point (an obstacle on it): replan at once, not at the rate bound. A
         change beside the plan (the darkness a moving robot leaves behind it, a shelf's echo)
-        can only make another path cheaper, which the next bounded replan finds."""
+        can only make another path cheaper, which the next bounded replan finds. Returns how
+        far ahead the first lethal point of the way is (metres along its raster points; 0 when
+        the way is unknown), None when the plan is not hit."""
         if not tr.touched_corridor:
-            return False
+            return None
         if tr.drive_path is None or tr.cost is None or tr.pose is None:
-            return True
+            return 0.0
         rest = _remaining(tr.drive_path, xy_to_rc(self.grid, tr.pose.x, tr.pose.y))
-        if not tr.cost.lethal[rest[:, 0], rest[:, 1]].any():
-            return False
+        on_way = tr.cost.lethal[rest[:, 0], rest[:, 1]]
+        if not on_way.any():
+            return None
         # with the hysteresis a kept plan has (_really_blocked): the segments hug the lethal
         # zone beside racks, and its edge flickering with the noise put ten robots a pass
         # into a search that kept their plans
-        return self._really_blocked(tr, rest)
+        if not self._really_blocked(tr, rest):
+            return None
+        return float(np.argmax(on_way)) * self.grid.resolution_m
 
     def _reexamine_no_path(self, tr: RobotTrack, now: float) -> None:
         """``no_path`` is never sticky: besides every change of its costs (which marks it

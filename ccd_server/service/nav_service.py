@@ -319,13 +319,15 @@ class NavService:
                 self._fleet_due = True
             self._publish_fleet(now)
             due = self.nav.due(now, self.maps.version)
+            if self.nav.last_pass.reroutes_deferred:
+                self._wake.set()  # the robots behind the cap: the next pass, at once
             t_planned = time.time()
             if t_planned - t_pass > self.cfg.ccd.slow_pass_log_s:
                 w = self.nav.last_pass
-                log.info("slow navigation pass: %.0f ms (map sync and cost fields %.0f ms; %d reroutes, %d new "
-                         "goals, %d repairs searched in %.0f ms; fleet dispatch %.0f ms)",
-                         (t_planned - t_pass) * 1e3, (t_synced - t_pass) * 1e3, w.reroutes, w.new_goals,
-                         w.repairs, w.replan_ms, w.fleet_ms)
+                log.info("slow navigation pass: %.0f ms (map sync and cost fields %.0f ms; %d reroutes (%d left for "
+                         "the next pass), %d new goals, %d repairs searched in %.0f ms; fleet dispatch %.0f ms)",
+                         (t_planned - t_pass) * 1e3, (t_synced - t_pass) * 1e3, w.reroutes, w.reroutes_deferred,
+                         w.new_goals, w.repairs, w.replan_ms, w.fleet_ms)
             for rid, msg in due:
                 self._publisher(rid).put(msg.to_bytes())
                 if msg.reason != "refresh":
