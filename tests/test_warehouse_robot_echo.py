@@ -105,20 +105,20 @@ def test_without_the_restore_a_late_disc_boxes_the_robot_in():
     assert _unsafe_near_robot(off, 20, disc_late_rounds=1) > 20
 
 
-POSE_RATE_HZ = 20.0
 DRIVE_Y = 3.05  # between two rows of cell corners
 
 
 def _dark_around_driving_robot(cfg, relay_lag_s: float, drive_s: float = 5.0) -> int:
     """The most unsafe points 0.35-1.5 m from a robot that stood 1 s and then sets off along a 10 m
-    patch (up to 1 m/s at 1 m/s^2). It reports its pose at 20 Hz; the node simulates it from its poses
+    patch (up to 1 m/s at 1 m/s^2). It reports its pose at robot.pose_rate_hz (the warehouse's 10 Hz;
+    20 Hz gives the same counts up to 200 ms of lag); the node simulates it from its poses
     (``RobotBodies``, driven on between them), and the echo filter's disc is its newest pose
     ``relay_lag_s`` before each round (the coordinator's relay), carried as the CCD carries it."""
     cfg = cfg.model_copy(update={"area": cfg.area.model_copy(update={"width_m": 10.0})})
     core, grid, world, sonar = _sensed_patch(cfg)
     s = core.sensors
     bodies = RobotBodies.from_config(cfg)
-    radius, rate = cfg.robot.radius_m, cfg.nodes.rate_hz
+    radius, rate, pose_hz = cfg.robot.radius_m, cfg.nodes.rate_hz, cfg.robot.pose_rate_hz
     t_arrive = 1.0 + cfg.aggregation.window_readings / rate  # the map is warm: the robot arrives
     t_start = t_arrive + 1.0  # ... and sets off (its arrival's own darkness is another test's)
     accel, top = cfg.robot.max_accel_mps2, cfg.robot.max_speed_mps
@@ -134,12 +134,12 @@ def _dark_around_driving_robot(cfg, relay_lag_s: float, drive_s: float = 5.0) ->
     rng = np.random.default_rng(1)
     poses_sent, ccd_motion, worst = 0, None, 0
     for k in range(cfg.aggregation.window_readings + int((1.0 + drive_s) * rate)):
-        t = 1.0 + k / rate + float(rng.uniform(0.0, 1.0 / POSE_RATE_HZ))  # rounds out of step with poses
-        while (t_pose := t_arrive + poses_sent / POSE_RATE_HZ) <= t:
+        t = 1.0 + k / rate + float(rng.uniform(0.0, 1.0 / pose_hz))  # rounds out of step with poses
+        while (t_pose := t_arrive + poses_sent / pose_hz) <= t:
             bodies.pose("r0", x_at(t_pose), DRIVE_Y, t_pose, t_pose)
             poses_sent += 1
         if poses_sent:
-            relayed = [t_arrive + j / POSE_RATE_HZ for j in range(poses_sent)]
+            relayed = [t_arrive + j / pose_hz for j in range(poses_sent)]
             for t_pose in [tp for tp in relayed if tp <= t - relay_lag_s][-2:]:
                 ccd_motion = next_motion(ccd_motion, x_at(t_pose), DRIVE_Y, t_pose,
                                          max_gap_s=cfg.ccd.robot_disc_horizon_s, max_speed_mps=2.0)
