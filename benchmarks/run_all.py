@@ -2,14 +2,16 @@
 
 ::
 
-    .venv/bin/python benchmarks/run_all.py [--quick] [--only NAME[,NAME]] [--out out/bench/results.json]
+    .venv/bin/python benchmarks/run_all.py [--quick] [--only NAME[,NAME]] [--merge] [--out out/bench/results.json]
 
 Each benchmark runs in its own interpreter (``benchmarks/bench_*.py --json-out ...``), bounded
 by a timeout, with its progress lines passed through on stderr; a benchmark that fails is
 reported as failed and the others still run. The whole suite takes about 4 minutes on a
 2-core machine (``--quick``: about 1 minute). Results go to ``out/bench/results.json`` (ignored
 by git); ``benchmarks/results.json`` is the published run, rewritten only on purpose
-(``make publish-bench``, i.e. ``--out benchmarks/results.json``).
+(``make publish-bench``, i.e. ``--out benchmarks/results.json``). ``--merge`` re-runs some
+benchmarks into an existing results file: their entries are replaced, each marked with
+``rerun`` (when), the rest and the file's own run time kept, and the target counts recomputed.
 """
 
 from __future__ import annotations
@@ -59,12 +61,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="fast smoke run of every benchmark")
     ap.add_argument("--only", default=None, help="comma-separated benchmark names (default: all)")
     ap.add_argument("--out", default=str(DEFAULT_OUT), help=f"results JSON (default: {DEFAULT_OUT.relative_to(ROOT)})")
+    ap.add_argument("--merge", action="store_true",
+                    help="replace only these benchmarks' entries in the existing --out file (marked 'rerun')")
     args = ap.parse_args(argv)
     names = BENCHMARKS if not args.only else [n.strip() for n in args.only.split(",")]
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:
         print(f"error: unknown benchmark(s) {unknown}; known: {BENCHMARKS}", file=sys.stderr)
         return 2
+    base = None
+    if args.merge:
+        try:
+            base = json.loads(Path(args.out).read_text(encoding="utf-8"))
+            if not isinstance(base.get("benchmarks"), dict):
+                raise ValueError("no 'benchmarks' object")
+        except (OSError, ValueError) as err:
+            print(f"error: --merge needs an existing results file at {args.out}: {err}", file=sys.stderr)
+            return 2
     info = machine_info()
     started = time.time()
     results = []
@@ -81,6 +94,13 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(markdown(r))
         print(f"_{r['seconds']} s_\n")
+    if base is not None:  # the file's other benchmarks stay; their targets count too
+        when = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(started))
+        for r in results:
+            r["rerun"] = when
+        merged = dict(base["benchmarks"])
+        merged.update({r["name"]: r for r in results})
+        results = [merged[n] for n in BENCHMARKS if n in merged]
     print("## Targets\n\n| benchmark | target | measured | goal | met |\n|---|---|---|---|---|")
     n_met = n_all = 0
     for r in results:
@@ -95,6 +115,8 @@ def main(argv: list[str] | None = None) -> int:
            "seconds": round(total, 1), "quick": args.quick,
            "targets_met": n_met, "targets": n_all,
            "benchmarks": {r["name"]: r for r in results}}
+    if base is not None:  # the run it was merged into gives the file's time, machine and note
+        doc = {**base, "targets_met": n_met, "targets": n_all, "benchmarks": doc["benchmarks"]}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     print(f"results: {args.out}")
