@@ -76,6 +76,33 @@ def test_stale_watch_no_path_means_stop_now():
     assert bad and bad[0].t > 0.2 + 0.5 + 0.25 - 1e-9
 
 
+def _judge(w, events):
+    out = []
+    for t, kind, _rid, what in inv.in_judging_order(events):
+        if kind == "path":
+            w.on_plan(t, what)
+        else:
+            out += w.on_pose("r0", what[0], what[1], 0.0, t)
+    return out
+
+
+def test_a_keep_alive_that_reaches_the_watcher_just_after_the_pose_it_caused_is_no_violation():
+    """A resumed CCD's keep-alive and the robot's first pose after it, in one sampling batch,
+    the pose first (other links): judged plans first, nothing to flag; a robot that moves with
+    no plan in the batch is still flagged."""
+    w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
+    w.on_plan(0.0, True)
+    assert _drive(w, 0.0, 3.0, 0.0)[0] == []  # standing, its plan stale from 1.0 s
+    resume = [(3.051, "pose", "r0", (3.05, 0.0125)), (3.101, "pose", "r0", (3.10, 0.0375)),
+              (3.102, "path", "r0", True)]
+    assert _judge(w, resume) == []
+    w2 = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
+    w2.on_plan(0.0, True)
+    _drive(w2, 0.0, 3.0, 0.0)
+    bad = _judge(w2, resume[:2])
+    assert bad and bad[0].kind == "moving_without_plan"
+
+
 def test_stale_watch_before_a_first_plan_is_not_judged():
     w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
     w.on_leg_start(0.0)

@@ -356,7 +356,7 @@ class Soak:
     def handle_events(self) -> None:
         with self.lock:
             batch, self.events = self.events, []
-        for t, kind, rid, msg in batch:
+        for t, kind, rid, msg in inv.in_judging_order(batch):
             if rid not in self.stale:
                 continue
             if kind == "path":

@@ -84,6 +84,15 @@ def robot_contacts(t: float, poses: dict[str, tuple[float, float]], radius_m: fl
 
 
 # ---- stop on stale plans -------------------------------------------------------------------------------
+def in_judging_order(events: list[tuple]) -> list[tuple]:
+    """One sampling batch of ``(t, kind, robot, message)`` with its plan messages (``"path"``)
+    first, each kind in arrival order. A CCD that resumes sends its keep-alives to the robots
+    and to the watcher over different links: a robot took one, drove on, and its pose reached the
+    watcher a few ms before the same keep-alive did (the soak's ``moving_without_plan`` after a
+    pause). Within a batch (~0.1 s, under ``StaleWatch.grace_s``) arrival order says nothing."""
+    return sorted(events, key=lambda e: e[1] != "path")
+
+
 @dataclass
 class StaleWatch:
     """One robot's plans and motion: a robot must be stopped once it has had no valid plan for
