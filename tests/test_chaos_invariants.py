@@ -103,6 +103,19 @@ def test_a_keep_alive_that_reaches_the_watcher_just_after_the_pose_it_caused_is_
     assert bad and bad[0].kind == "moving_without_plan"
 
 
+def test_stale_watch_after_the_ccd_is_back_waits_for_the_watchers_link():
+    """A robot that drives on right after the CCD is resumed may have heard a keep-alive the
+    watcher's link was not back for: not judged for relink_s (and braking time), then again."""
+    w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
+    w.on_plan(0.0, True)
+    _drive(w, 0.0, 3.0, 0.0)  # standing, its plan stale from 1.0 s
+    w.ccd_back(3.0)
+    ok, x = _drive(w, 3.0, 3.0 + w.relink_s + 0.5 + w.grace_s - 0.01, 0.5)
+    assert ok == []
+    late, _ = _drive(w, 3.0 + w.relink_s + 0.5 + w.grace_s - 0.01, 4.9, 0.5, x)
+    assert late and late[0].kind == "moving_without_plan"
+
+
 def test_stale_watch_before_a_first_plan_is_not_judged():
     w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
     w.on_leg_start(0.0)

@@ -518,10 +518,13 @@ class Soak:
             with self.lock:
                 self.node_down[i].up(now)
             self.resend_at.append(now + 3.0)  # the whole world again, once the node has linked
-        elif kind == FaultKind.KILL_CCD:
-            self.start_ccd()
-        elif kind == FaultKind.PAUSE_CCD:
-            os.kill(rec["pid"], signal.SIGCONT)
+        elif kind in (FaultKind.KILL_CCD, FaultKind.PAUSE_CCD):
+            if kind == FaultKind.KILL_CCD:
+                self.start_ccd()
+            else:
+                os.kill(rec["pid"], signal.SIGCONT)
+            for watch in self.stale.values():  # its links come back in any order (StaleWatch.ccd_back)
+                watch.ccd_back(time.time())
         elif kind == FaultKind.KILL_ROBOT:
             rid = rec["target"]
             self.killed_robot.discard(rid)

@@ -86,10 +86,10 @@ def robot_contacts(t: float, poses: dict[str, tuple[float, float]], radius_m: fl
 # ---- stop on stale plans -------------------------------------------------------------------------------
 def in_judging_order(events: list[tuple]) -> list[tuple]:
     """One sampling batch of ``(t, kind, robot, message)`` with its plan messages (``"path"``)
-    first, each kind in arrival order. A CCD that resumes sends its keep-alives to the robots
-    and to the watcher over different links: a robot took one, drove on, and its pose reached the
-    watcher a few ms before the same keep-alive did (the soak's ``moving_without_plan`` after a
-    pause). Within a batch (~0.1 s, under ``StaleWatch.grace_s``) arrival order says nothing."""
+    first, each kind in arrival order. The CCD's plans and a robot's poses reach the watcher
+    over different links: a robot may take a plan, drive on and have its pose arrive a few ms
+    before the plan does. Within a batch (~0.1 s, under ``StaleWatch.grace_s``) arrival order
+    across links says nothing."""
     return sorted(events, key=lambda e: e[1] != "path")
 
 
@@ -106,12 +106,21 @@ class StaleWatch:
     max_gap_s: float = 0.3  # poses further apart than this give no speed
     gaps_s: list[float] = field(default_factory=list)  # those gaps (the robot loop's stalls)
     resumed_at: float = -math.inf  # the first pose after the last stall
+    relink_s: float = 1.0  # after the CCD is back, how long the watcher may not hear it yet (ccd_back)
+    relink_until: float = -math.inf
     valid_until: float = -math.inf  # after this the robot should be braking
     _last_pose: tuple[float, float, float] | None = None
     speed_mps: float = 0.0
 
     def on_plan(self, t: float, has_waypoints: bool) -> None:
         self.valid_until = t + self.stale_s if has_waypoints else min(self.valid_until, t)
+
+    def ccd_back(self, t: float) -> None:
+        """The CCD was resumed or restarted at ``t``. Its links come back in any order: a robot
+        heard the resumed CCD's fresh keep-alive 15 ms after SIGCONT and drove on, while the
+        watcher's own link was not back and never got it (the soak's ``moving_without_plan`` at
+        the end of each pause). Moving is judged again ``relink_s`` later, braking time after it."""
+        self.relink_until = max(self.relink_until, t + self.relink_s)
 
     def on_leg_start(self, t: float) -> None:
         """A new robot process: it is stopped until its first plan."""
@@ -137,7 +146,7 @@ class StaleWatch:
         elif stamp < last[0]:
             self._last_pose = (stamp, x, y)
         # judged on the robot's own stamp: a pose delivered late shows where the robot was then
-        late = stamp - (max(self.valid_until, self.resumed_at) + self.brake_s + self.grace_s)
+        late = stamp - (max(self.valid_until, self.resumed_at, self.relink_until) + self.brake_s + self.grace_s)
         if late > 0 and self.speed_mps > self.stop_speed_mps and self.valid_until > -math.inf:
             return [Violation("moving_without_plan", stamp, f"{rid} moves at {self.speed_mps:.3f} m/s "
                                                         f"{late:.2f} s after it should have stopped")]
