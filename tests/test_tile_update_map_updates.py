@@ -48,3 +48,30 @@ def test_point_updates_equal_whole_raster_updates_and_track_every_change():
         assert k == 0 or ref.rects  # the test exercises changed blocks
     stitched.clear(region)
     assert stitched.take_changed_points() is None  # a clear: the whole region again
+
+
+def test_each_reader_takes_its_own_changes():
+    """The viewers' updates and the navigation each see every change once: one taking its
+    changes does not take the other's."""
+    shape, region = (40, 30), DirtyRegion(10, 40, 0, 30)
+    stitched = StitchedMap(shape, AggregationConfig())
+    scale = 2.0**40
+    full_index = (np.arange(4, dtype=np.uint32), np.zeros(0, np.uint32))
+    full_values = (np.full(4, 2**30, np.int64), np.zeros(0, np.int64))
+    stitched.apply(TileUpdate(1, 1, 0, scale, region, True, full_index, full_values))
+    assert stitched.take_changed_points("updates") is None  # a full update: everything
+    first = (np.array([5, 31], np.uint32), np.array([31], np.uint32))
+    stitched.apply(TileUpdate(1, 2, 1, scale, region, False, first, (np.array([1, 2], np.int64), np.array([3], np.int64))))
+    assert stitched.take_changed_points("updates").tolist() == [305, 331]
+    second = (np.array([7], np.uint32), np.zeros(0, np.uint32))
+    stitched.apply(TileUpdate(1, 3, 2, scale, region, False, second, (np.array([9], np.int64), np.zeros(0, np.int64))))
+    assert stitched.take_changed_points("navigation") is None  # it has not asked since the full update
+    third = (np.zeros(0, np.uint32), np.array([2], np.uint32))
+    stitched.apply(TileUpdate(1, 4, 3, scale, region, False, third, (np.zeros(0, np.int64), np.array([4], np.int64))))
+    assert stitched.take_changed_points("updates").tolist() == [302, 307]
+    assert stitched.take_changed_points("navigation").tolist() == [302]
+    assert stitched.take_changed_points("navigation").tolist() == []
+    sets = stitched.sets_at(np.array([302, 307]))
+    whole = stitched.sets()
+    for name in ("S", "U", "E", "O"):
+        np.testing.assert_array_equal(getattr(sets, name), getattr(whole, name).reshape(-1)[[302, 307]])

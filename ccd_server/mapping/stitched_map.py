@@ -7,7 +7,13 @@ are exactly the single-process map's: the fuzzy sets read from them (``MapViews.
 seam at tile borders. The planner reads this map like any other.
 
 A tile whose worker is gone is cleared to indeterminate (``clear``): its area must not stay
-safe on old evidence. Pure: no Zenoh, no asyncio.
+safe on old evidence.
+
+Two readers ask what changed since they last asked (``take_changed_points``): the viewers'
+``ccd/map/updates`` and the navigation. Each keeps its own record, so neither takes the
+other's changes; the navigation then derives the sets of those points alone (``sets_at``), not
+of their bounding rectangle (on the warehouse a pass's rectangle is ~90,000 points, of which
+~70 changed). Pure: no Zenoh, no asyncio.
 """
 
 from __future__ import annotations
@@ -17,9 +23,30 @@ import numpy as np
 from wsn_common.config import AggregationConfig
 from wsn_common.errors import MessageError
 from ccd_server.mapping.fuzzy_map import MapViews
-from ccd_server.mapping.fuzzy_model import derive_sets, from_transformed
+from ccd_server.mapping.fuzzy_model import FuzzySets, derive_sets, from_transformed
 from wsn_common.tile_updates import TileUpdate
 from wsn_common.regions import DirtyRegion
+
+READERS = ("updates", "navigation")
+"""Who takes the stitched map's changes (``StitchedMap.take_changed_points``)."""
+
+
+class ChangeRecord:
+    """The points written since one reader last took them: point by point, or ``wholesale``
+    (a full update or a clear changed whole regions; the reader must look at everything)."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.touched = np.zeros(shape, dtype=bool)
+        self.wholesale = True  # a new map: everything is new
+
+    def take(self) -> np.ndarray | None:
+        if self.wholesale:
+            self.wholesale = False
+            self.touched[...] = False
+            return None
+        flat = np.flatnonzero(self.touched)
+        self.touched.reshape(-1)[flat] = False
+        return flat
 
 
 class StitchedMap(MapViews):
@@ -37,9 +64,7 @@ class StitchedMap(MapViews):
         self.version = 0
         self.scale: float | None = None
         self._t = np.zeros(self.shape + (2,), dtype=np.int64)
-        # what changed since take_changed_points: point by point, or wholesale (full, clear)
-        self._touched = np.zeros(self.shape, dtype=bool)
-        self._wholesale = True
+        self._changes = {reader: ChangeRecord(self.shape) for reader in READERS}
 
     def apply(self, update: TileUpdate) -> DirtyRegion:
         """Write a worker's update (``tile_update.TileUpdate``, its tile's global region); a full
@@ -57,12 +82,13 @@ class StitchedMap(MapViews):
         tile = self._t[region.slices]
         if update.full:
             tile[...] = 0
-            self._wholesale = True
-        touched = self._touched[region.slices]
+            for rec in self._changes.values():
+                rec.wholesale = True
         for ch in (0, 1):
             r, c = np.divmod(update.index[ch].astype(np.int64), region.col1 - region.col0)
             tile[r, c, ch] = update.values[ch]
-            touched[r, c] = True
+            for rec in self._changes.values():
+                rec.touched[region.slices][r, c] = True
         changed = update.changed_region()
         if not changed.is_empty:
             self.version += 1
@@ -71,28 +97,28 @@ class StitchedMap(MapViews):
     def clear(self, region: DirtyRegion) -> DirtyRegion:
         """Forget a rectangle (its worker is gone): back to indeterminate."""
         self._t[region.slices] = 0
-        self._wholesale = True
+        for rec in self._changes.values():
+            rec.wholesale = True
         self.version += 1
         return region
 
-    def take_changed_points(self) -> np.ndarray | None:
-        """Row-major raster indices of the points written since the previous call (increasing
-        int64), or None if a full update or a clear changed whole regions meanwhile."""
-        if self._wholesale:
-            self._wholesale = False
-            self._touched[...] = False
-            return None
-        flat = np.flatnonzero(self._touched)
-        self._touched.reshape(-1)[flat] = False
-        return flat
+    def take_changed_points(self, reader: str = "updates") -> np.ndarray | None:
+        """Row-major raster indices of the points written since this ``reader`` (one of
+        ``READERS``) last called (increasing int64), or None if a full update or a clear changed
+        whole regions meanwhile (and for the first call)."""
+        return self._changes[reader].take()
 
-    def safe_at(self, flat: np.ndarray) -> np.ndarray:
-        """S at some points (row-major raster indices), as ``sets`` computes it."""
+    def sets_at(self, flat: np.ndarray) -> FuzzySets:
+        """The sets at some points (row-major raster indices; 1-D arrays), as ``sets`` computes them."""
         t = self._t.reshape(-1, 2)[np.asarray(flat, dtype=np.int64)]
         scale = self.scale or 1.0
         lam, union = self.aggregation.dombi_lambda, self.aggregation.union
         return derive_sets(from_transformed(t[:, 0] / scale, union, lam),
-                           from_transformed(t[:, 1] / scale, union, lam)).S
+                           from_transformed(t[:, 1] / scale, union, lam))
+
+    def safe_at(self, flat: np.ndarray) -> np.ndarray:
+        """S at some points (row-major raster indices), as ``sets`` computes it."""
+        return self.sets_at(flat).S
 
     def sums(self, region: DirtyRegion | None = None) -> np.ndarray:
         """The fixed-point sums (rows, cols, 2) of a region or the whole raster (a view)."""
@@ -104,4 +130,4 @@ class StitchedMap(MapViews):
         return t[..., 0] / scale, t[..., 1] / scale
 
 
-__all__ = ["StitchedMap"]
+__all__ = ["READERS", "ChangeRecord", "StitchedMap"]

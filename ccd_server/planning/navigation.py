@@ -430,8 +430,29 @@ class Navigator:
         cols = np.flatnonzero(~same.all(axis=0))
         self.S[sl] = S_region
         self.U[sl] = U_region
-        region = DirtyRegion(region.row0 + int(rows[0]), region.row0 + int(rows[-1]) + 1,
-                             region.col0 + int(cols[0]), region.col0 + int(cols[-1]) + 1)
+        self._fields_changed(DirtyRegion(region.row0 + int(rows[0]), region.row0 + int(rows[-1]) + 1,
+                                         region.col0 + int(cols[0]), region.col0 + int(cols[-1]) + 1))
+
+    def map_changed_at(self, flat: np.ndarray, S: np.ndarray, U: np.ndarray) -> None:
+        """``map_changed`` for a change known point by point: ``flat`` are row-major raster
+        indices, ``S`` and ``U`` the sets there (a map that knows which points its updates
+        wrote need not derive, nor this compare, the sets of their whole bounding rectangle)."""
+        flat = np.asarray(flat, dtype=np.int64).reshape(-1)
+        if flat.size == 0:
+            return
+        s_all, u_all = self.S.reshape(-1), self.U.reshape(-1)  # views: both are C-contiguous
+        s_old, u_old = s_all[flat], u_all[flat]
+        same = ((s_old == S) | (np.isnan(s_old) & np.isnan(S))) & ((u_old == U) | (np.isnan(u_old) & np.isnan(U)))
+        if same.all():
+            return
+        moved = flat[~same]
+        s_all[moved] = S[~same]
+        u_all[moved] = U[~same]
+        r, c = np.divmod(moved, self.grid.shape[1])
+        self._fields_changed(DirtyRegion(int(r.min()), int(r.max()) + 1, int(c.min()), int(c.max()) + 1))
+
+    def _fields_changed(self, region: DirtyRegion) -> None:
+        """S or U changed inside ``region`` (``self.S`` and ``self.U`` hold the new map)."""
         # the map's part of the cost fields once per robot radius (footprint_layer), then each
         # robot's own field takes the points that changed there
         fields: dict[float, list[tuple[RobotTrack, CostField]]] = {}

@@ -139,6 +139,15 @@ class TiledMapService(MapFeed):
     def sets(self, region: DirtyRegion):
         return self.map.sets(region)
 
+    def changed_sets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The points the workers' updates changed since the navigation last asked, with their
+        S and U; every point after a full update or a cleared tile (and at the first call)."""
+        flat = self.map.take_changed_points("navigation")
+        if flat is None:
+            flat = np.arange(self.grid.shape[0] * self.grid.shape[1], dtype=np.int64)
+        sets = self.map.sets_at(flat)
+        return flat, sets.S, sets.U
+
     def set_robot_discs(self, discs: np.ndarray) -> None:
         self._discs_pub.put(RobotDiscs.of(discs, time.time()).to_bytes())
 
@@ -239,7 +248,7 @@ class TiledMapService(MapFeed):
     def _map_update_message(self, region: DirtyRegion, sent: np.ndarray, base: int):
         """Only the points the workers' updates changed get their S derived (``map_update_at``);
         after a full update or a cleared tile, the whole region."""
-        flat = self.map.take_changed_points()
+        flat = self.map.take_changed_points("updates")
         if flat is None:
             return super()._map_update_message(region, sent, base)
         ccd = self.cfg.ccd

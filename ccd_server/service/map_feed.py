@@ -90,6 +90,8 @@ class NavigableMap(Protocol):
 
     def sets(self, region: DirtyRegion): ...
 
+    def changed_sets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None: ...
+
     def set_robot_discs(self, discs: np.ndarray) -> None: ...
 
 
@@ -120,6 +122,12 @@ class MapFeed:
         self._tasks: list[asyncio.Task] = []
         self._update_pub = None
         self._status_snapshot: bytes | None = None  # replaced whole (one reference): thread-safe to read
+
+    def changed_sets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``(flat, S, U)``: the row-major raster indices of every point whose sums changed since
+        the navigation last asked, and their S and U; or None when this map does not know its
+        changes point by point (the dirty regions its listeners were told then say where)."""
+        return None
 
     def _changed(self, dirty: DirtyRegion, *, urgent: bool = False, step_follows: bool = False) -> None:
         """On the loop: the map changed in ``dirty``; remember it for the next update and tell

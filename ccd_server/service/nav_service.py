@@ -274,9 +274,14 @@ class NavService:
             log.info("robot %s left: %s", rid, why)
 
     def _sync_map(self) -> None:
+        """The map's changes into the navigation: point by point where the map knows them (the
+        tiled coordinator), else over the dirty region its listeners were told."""
         region, self._dirty = self._dirty, DirtyRegion.none()
         self._dirty_t = None
-        if not region.is_empty:
+        changed = self.maps.changed_sets()
+        if changed is not None:
+            self.nav.map_changed_at(*changed)
+        elif not region.is_empty:
             sets = self.maps.sets(region)
             self.nav.map_changed(region, sets.S, sets.U)
 
