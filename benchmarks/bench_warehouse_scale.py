@@ -16,7 +16,10 @@ this benchmark runs it at a reduced rate and *measures* what 20 Hz would need.
    --nodes 4 --rate R`` on a free loopback port. CPU seconds (user + system, psutil) of every
    process over an idle window and then over a measuring window at rate ``R``; readings per
    tile from each worker's ``ccd/tiles/{id}/status``; update bytes by subscribing to
-   ``ccd/tiles/*/sums``; resident memory per process. "Kept up": nothing dropped or pending.
+   ``ccd/tiles/*/sums``; resident memory per process. "Kept up": nothing dropped in the measuring
+   window and less than a second's readings pending at its end (what the workers shed before it,
+   while the nodes start and 16 workers load their placements on a loaded machine, is reported
+   apart).
 
 Cores at 20 Hz, term by term, each a measured cost times its 20 Hz rate: workers = the
 kernel's CPU per reading (offline) x deliveries per round (routing: every sensor, to each tile
@@ -293,9 +296,12 @@ def live(tiles: str, rate_hz: float, nodes: int, measure_s: float, workdir: Path
     per_tile = {}
     for tid in st1:
         a, b = st0.get(tid, {}), st1[tid]
+        # dropped: in the measuring window; dropped_before: while the nodes started and the
+        # windows filled (the workers still loading their placements), before it
         per_tile[tid] = {"received": b["readings_received"] - a.get("readings_received", 0),
                          "applied": b["readings_applied"] - a.get("readings_applied", 0),
-                         "dropped": b["readings_dropped"], "pending": b["readings_pending"]}
+                         "dropped": b["readings_dropped"] - a.get("readings_dropped", 0),
+                         "dropped_before": a.get("readings_dropped", 0), "pending": b["readings_pending"]}
     workers = [pid for pid in cpu if pid in worker_pids]
     w_cpu = sum(cpu[p] for p in workers)
     w_idle = sum(idle.get(p, 0.0) for p in workers)
@@ -312,6 +318,7 @@ def live(tiles: str, rate_hz: float, nodes: int, measure_s: float, workdir: Path
             "worker_rss_mb": [rss[p] for p in workers if p in rss], "coordinator_rss_mb": rss.get(ccd.pid, 0.0),
             "node_rss_mb": sum(rss[p] for p in node_pids if p in rss),
             "dropped": sum(t["dropped"] for t in per_tile.values()),
+            "dropped_before": sum(t["dropped_before"] for t in per_tile.values()),
             "pending": sum(t["pending"] for t in per_tile.values()),
             "worker_cpu_s_each": sorted(cpu[p] for p in workers)}
 
@@ -380,6 +387,10 @@ def result(off: dict, lv: dict) -> dict:
     est = cores_at(off, lv, n_tiles, TARGET_HZ)
     dt = lv["measure_s"]
     kept_up = lv["dropped"] == 0 and lv["pending"] < lv["received"] / dt  # under a second's backlog
+    if "dropped_before" in lv:  # the window's drops (an earlier run's file counted the start-up's too)
+        dropped_note = f"dropped {lv['dropped']:,} in the window ({lv['dropped_before']:,} before it, while the nodes started)"
+    else:
+        dropped_note = f"dropped {lv['dropped']:,} in all"
     per_reading_us = est["worker_all_in_us_per_reading"]
     node_us = est["node_us_per_delivery"]
     say(NAME, f"live: {lv['received'] / dt:,.0f} deliveries/s, workers {lv['worker_cpu_s'] / dt:.2f} cores, "
@@ -415,7 +426,7 @@ def result(off: dict, lv: dict) -> dict:
                ["sensor nodes (simulated)", nodes, lv["node_cpu_s"] / dt, f"{node_us:.2f} per delivery",
                 f"{lv['node_rss_mb'] / max(nodes, 1):.0f}"]],
               [f"{lv['received'] / dt:,.0f} readings/s delivered to tiles, {lv['applied'] / dt:,.0f} applied; "
-               f"kept up: {'yes' if kept_up else 'NO'} (dropped {lv['dropped']:,} in all, pending {lv['pending']:,} at the end)",
+               f"kept up: {'yes' if kept_up else 'NO'} ({dropped_note}, pending {lv['pending']:,} at the end)",
                f"idle (before the nodes started): workers {lv['worker_idle_cpu_per_s']:.2f} cores together, "
                f"coordinator {lv['coordinator_idle_cpu_per_s']:.2f}; the workers were up {lv['up_s']:.0f} s after the start",
                f"tile updates: {lv['updates'] / dt:.1f}/s, {lv['update_bytes'] / dt / 2**20:.2f} MB/s; a delivery is one "

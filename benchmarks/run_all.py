@@ -11,7 +11,8 @@ reported as failed and the others still run. The whole suite takes about 4 minut
 by git); ``benchmarks/results.json`` is the published run, rewritten only on purpose
 (``make publish-bench``, i.e. ``--out benchmarks/results.json``). ``--merge`` re-runs some
 benchmarks into an existing results file: their entries are replaced, each marked with
-``rerun`` (when), the rest and the file's own run time kept, and the target counts recomputed.
+``rerun`` (when), the rest and the file's own run time kept, and the target counts recomputed;
+a re-run that fails keeps the file's earlier entry (and the exit status is 1).
 """
 
 from __future__ import annotations
@@ -94,12 +95,17 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(markdown(r))
         print(f"_{r['seconds']} s_\n")
+    failed = [r["name"] for r in results if "error" in r]
     if base is not None:  # the file's other benchmarks stay; their targets count too
         when = time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(started))
         for r in results:
             r["rerun"] = when
         merged = dict(base["benchmarks"])
-        merged.update({r["name"]: r for r in results})
+        for r in results:
+            if "error" in r and r["name"] in merged:  # a failed re-run does not throw away a result
+                print(f"kept the file's earlier {r['name']} entry: its re-run failed ({r['error']})\n")
+                continue
+            merged[r["name"]] = r
         results = [merged[n] for n in BENCHMARKS if n in merged]
     print("## Targets\n\n| benchmark | target | measured | goal | met |\n|---|---|---|---|---|")
     n_met = n_all = 0
@@ -120,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
     print(f"results: {args.out}")
-    return 0 if all("error" not in r for r in results) else 1
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

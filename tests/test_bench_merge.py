@@ -50,3 +50,16 @@ def test_merge_without_a_results_file_is_one_error_line(run_all, tmp_path, capsy
     assert run_all.main(["--only", "bench_warehouse", "--merge", "--out", str(tmp_path / "none.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: --merge needs an existing results file")
+
+
+def test_a_failed_rerun_keeps_the_files_earlier_entry(run_all, tmp_path, capsys, monkeypatch):
+    out = tmp_path / "results.json"
+    kept = {"name": "bench_warehouse", "targets": [_target(True)], "data": {"p95": 81}}
+    base = {"machine": {}, "started": "2026-01-01T00:00:00", "seconds": 1.0, "quick": False,
+            "targets_met": 1, "targets": 1, "benchmarks": {"bench_warehouse": kept}}
+    out.write_text(json.dumps(base))
+    monkeypatch.setattr(run_all, "run_one", lambda name, quick, tmp: {"name": name, "error": "exit status 1"})
+    assert run_all.main(["--only", "bench_warehouse", "--merge", "--out", str(out)]) == 1
+    doc = json.loads(out.read_text())
+    assert doc["benchmarks"]["bench_warehouse"] == kept and (doc["targets_met"], doc["targets"]) == (1, 1)
+    assert "kept the file's earlier bench_warehouse entry" in capsys.readouterr().out
