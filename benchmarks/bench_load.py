@@ -125,12 +125,12 @@ def reroutes(cfg, obs: Observer, n_events: int, budget_s: float, tag: str) -> tu
         lo, hi = p - BOX_M / 2, p + BOX_M / 2
         oid = f"load{k}"
         k += 1
-        seeing = _seeing_nodes(cfg, lo, hi)
-        t_cmd = time.time()
+        t_cmd = time.time()  # which nodes see the box is worked out after its plan (the first call compiles)
         obs.command("add", oid, {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
         found = _avoiding_plan(obs, t_cmd, lo, hi, clear_m, EVENT_TIMEOUT_S)
         evs = obs.events_of(oid, "added")
         obs.command("remove", oid)
+        seeing = _seeing_nodes(cfg, lo, hi)
         if found is None or not evs:
             timeouts += 1
             say(NAME, f"{tag} {oid}: no avoiding plan within {EVENT_TIMEOUT_S:g} s")

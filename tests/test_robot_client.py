@@ -163,7 +163,10 @@ def test_without_fresh_plans_the_robot_stops(cfg, network, keys, running):
     ccd.plan(1, [(0.125, 0.125), (0.875, 0.125)])  # once, never refreshed
     wait_for_sync(lambda: robot.client.follower.status == FollowerStatus.STOPPED_STALE, timeout_s=3,
                   what="the stale rule")
-    time.sleep(0.5)  # braking done
+    # braking done (on a loaded machine it can take longer than a fixed sleep), then a few steps at rest
+    wait_for_sync(lambda: robot.client.state.vx == 0.0 and robot.client.state.vy == 0.0, timeout_s=5,
+                  what="the robot at rest")
+    time.sleep(0.3)
     robot.stop.set()
     res = robot.join()
     assert not res.arrived and res.status == FollowerStatus.STOPPED_STALE

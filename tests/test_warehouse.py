@@ -100,3 +100,49 @@ def test_the_static_fuzzy_map_leaves_every_aisle_open(cfg):
     # with a margin: a sonar's window short of a third of its readings keeps the floor safe
     assert arrays["S"][drivable].min() >= cfg.planner.safe_threshold + 0.1
     assert not any(unsafe[xy_to_rc(grid, *p)] for p in pick_spots(cfg, 1.2, 1.6))
+
+
+def test_a_box_goes_where_the_robot_was_headed_before_anything_slow_runs(cfg, monkeypatch):
+    """``reroutes`` puts the box at the point it chose at once: which nodes see it is worked out
+    after the plan (the first call compiles a kernel for seconds on a cold numba cache, and a box
+    placed after that landed on the robot, which had driven on)."""
+    import time
+
+    from ccd_server.tools import warehouse_run as wr
+
+    order: list[str] = []
+
+    class FakeObserver:
+        def __init__(self):
+            self.t_add = None
+
+        def latest(self):
+            now = time.time()
+            plan = {"reason": "new_goal", "final": True, "waypoints": [[6.0, 10.0], [40.0, 10.0]]}
+            return {"r1": plan}, {"r1": (now, 6.0, 10.0)}
+
+        def command(self, op, oid, shape=None):
+            order.append(op)
+            if op == "add":
+                self.t_add = time.time()
+
+        def plans_since(self, rid, t):
+            # an avoiding plan 20 ms after the box: round the box by 1 m to the north
+            if self.t_add is None or time.time() < self.t_add + 0.02:
+                return []
+            return [(self.t_add + 0.02, {"reason": "map_changed",
+                                         "waypoints": [[6.0, 10.0], [7.0, 11.0], [8.5, 11.0], [40.0, 10.0]]})]
+
+        def events_of(self, oid, kind):
+            return [{"node_id": "node0", "stamp": self.t_add + 0.005}]
+
+    def slow_seeing(cfg, lo, hi):
+        order.append("seeing")
+        time.sleep(0.3)
+        return ["node0"]
+
+    monkeypatch.setattr(wr, "seeing_nodes", slow_seeing)
+    monkeypatch.setattr(wr, "RECOVER_S", 0.0)
+    records, timeouts = wr.reroutes(cfg, FakeObserver(), time.time() + 0.05, np.random.default_rng(0), lambda: None)
+    assert order[:3] == ["add", "remove", "seeing"] and timeouts == 0
+    assert records and all(r["delay_ms"] < 100 for r in records)

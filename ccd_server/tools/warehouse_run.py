@@ -331,7 +331,8 @@ def reroutes(cfg: ScenarioConfig, obs: Observer, until: float, rng: np.random.Ge
         lo, hi = p - BOX_M / 2, p + BOX_M / 2
         oid = f"box{k}"
         k += 1
-        seeing = seeing_nodes(cfg, lo, hi)
+        # which nodes see the box is found after its plan: the first call compiles a kernel
+        # (1.8 s on a cold numba cache), and the robot drove on meanwhile, past the box's point
         t_cmd = time.time()
         obs.command("add", oid, {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
         found = None
@@ -344,6 +345,7 @@ def reroutes(cfg: ScenarioConfig, obs: Observer, until: float, rng: np.random.Ge
             time.sleep(0.005)
         evs = obs.events_of(oid, "added")
         obs.command("remove", oid)
+        seeing = seeing_nodes(cfg, lo, hi)
         if found is None or not evs:
             timeouts += 1
             say(f"{oid} on {rid}'s plan: no avoiding plan within {EVENT_TIMEOUT_S:g} s")
