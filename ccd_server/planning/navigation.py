@@ -422,8 +422,7 @@ class Navigator:
         # sonars, every round, all over the floor). Only the points that changed reach the
         # robots' cost fields (a full-raster refresh per robot per change is what 20 robots on
         # 500 x 500 cannot afford).
-        same = ((self.S[sl] == S_region) | (np.isnan(self.S[sl]) & np.isnan(S_region))) & \
-               ((self.U[sl] == U_region) | (np.isnan(self.U[sl]) & np.isnan(U_region)))
+        same = _same_values(self.S[sl], S_region) & _same_values(self.U[sl], U_region)
         if same.all():
             return
         rows = np.flatnonzero(~same.all(axis=1))
@@ -442,7 +441,7 @@ class Navigator:
             return
         s_all, u_all = self.S.reshape(-1), self.U.reshape(-1)  # views: both are C-contiguous
         s_old, u_old = s_all[flat], u_all[flat]
-        same = ((s_old == S) | (np.isnan(s_old) & np.isnan(S))) & ((u_old == U) | (np.isnan(u_old) & np.isnan(U)))
+        same = _same_values(s_old, S) & _same_values(u_old, U)
         if same.all():
             return
         moved = flat[~same]
@@ -721,6 +720,11 @@ class Navigator:
             tr.plan_path = tr.drive_path = None
             tr.corridor = None
         return self._message(tr, reason, now, map_version)
+
+
+def _same_values(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """Elementwise: equal, or both unknown (NaN)."""
+    return (old == new) | (np.isnan(old) & np.isnan(new))
 
 
 def _remaining(path: np.ndarray | None, start_rc: tuple[int, int]) -> np.ndarray:
