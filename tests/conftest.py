@@ -49,6 +49,19 @@ def _the_test_run_writes_nothing_tracked():
         pytest.fail(f"the test run changed published or root files (outputs belong in out/): {new}")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _kernels_compiled():
+    """Compile the numba kernels once, before the first test, as the CLI does before a service
+    goes live (``ccd_server.tools.warmup``). On a cold cache (a fresh clone, as in CI) the first
+    call of each kernel compiles for seconds inside whatever test makes it, on the event loop:
+    a bounded wait for "readings processed" then timed out on a slow machine, though nothing was
+    wrong. Tests that check the warm-up itself run it in a fresh interpreter."""
+    from ccd_server.tools.warmup import compile_kernels
+    from wsn_common.config import ScenarioConfig
+
+    compile_kernels(ScenarioConfig())
+
+
 @pytest.fixture
 def endpoint() -> str:
     """A fresh loopback endpoint for one test's hub (the CCD listens, others connect)."""
