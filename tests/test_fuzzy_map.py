@@ -42,6 +42,18 @@ def assert_same(fast, ref, atol):
     np.testing.assert_array_equal(fast.window_fill(), ref.window_fill())
 
 
+def assert_bounds(fast_dirty, ref_dirty, before, after):
+    """The fast map's dirty rectangle holds every change and lies inside the reference's (which
+    covers every sensor read; the fast one may leave out a sonar whose reading changed nothing)."""
+    changed = np.argwhere((after.S != before.S) | (after.U != before.U))
+    if changed.size:
+        assert not fast_dirty.is_empty
+        assert np.all((changed[:, 0] >= fast_dirty.row0) & (changed[:, 0] < fast_dirty.row1))
+        assert np.all((changed[:, 1] >= fast_dirty.col0) & (changed[:, 1] < fast_dirty.col1))
+    if not fast_dirty.is_empty:
+        assert ref_dirty.union(fast_dirty) == ref_dirty
+
+
 @pytest.mark.parametrize("union,lam", UNIONS)
 def test_kernel_equals_reference(union, lam):
     rng = np.random.default_rng(7)
@@ -50,7 +62,8 @@ def test_kernel_equals_reference(union, lam):
     idx, r, t = stream(rng, 900)
     for a in range(0, idx.size, 150):  # several batches, a sensor appears several times in each
         sl = slice(a, a + 150)
-        assert fast.apply(idx[sl], r[sl], t[sl]) == ref.apply(idx[sl], r[sl], t[sl])
+        before = fast.sets()
+        assert_bounds(fast.apply(idx[sl], r[sl], t[sl]), ref.apply(idx[sl], r[sl], t[sl]), before, fast.sets())
         assert_same(fast, ref, atol=1e-9)
     assert fast.expire(t[-1] - 0.3) == ref.expire(t[-1] - 0.3)
     assert_same(fast, ref, atol=1e-9)
@@ -71,7 +84,8 @@ def test_free_up_to_readings_equal_reference_and_give_no_occupied_evidence(union
     r[rng.random(r.size) < 0.02] = -0.0
     for a in range(0, idx.size, 150):
         sl = slice(a, a + 150)
-        assert fast.apply(idx[sl], r[sl], t[sl]) == ref.apply(idx[sl], r[sl], t[sl])
+        before = fast.sets()
+        assert_bounds(fast.apply(idx[sl], r[sl], t[sl]), ref.apply(idx[sl], r[sl], t[sl]), before, fast.sets())
         assert_same(fast, ref, atol=1e-9)
     assert fast.forget(np.arange(len(SENSORS))) == ref.forget(np.arange(len(SENSORS)))
     assert_same(fast, ref, atol=1e-9)
@@ -87,6 +101,53 @@ def test_free_up_to_readings_equal_reference_and_give_no_occupied_evidence(union
     touching.apply([9], [-0.0], [0.0])
     assert touching.window_fill([9])[0] == 1 and not touching.memberships()[0].any()
     assert not touching.memberships()[1].any()
+
+
+@pytest.mark.parametrize("union,lam", UNIONS)
+def test_sums_are_exactly_those_of_the_readings_in_the_windows(union, lam):
+    """A reading that pushes an older one out of its window replaces it in the sums (the fast
+    kernel walks only the part of the cone where the two differ, and nothing for an equal one):
+    after every batch the fixed-point sums must equal, bit for bit, those of a fresh map fed only
+    what each window now holds. Rounds mix runs of no echo, exactly repeated echoes, noisy ones,
+    moves and free-up-to ranges (-r, -0.0)."""
+    rng = np.random.default_rng(5)
+    w = 5
+    agg = dict(window_readings=w, window_s=1e9, drop_on_jump_m=None)
+    fast = make(union, lam, **agg)
+    n = len(SENSORS)
+    kind = rng.integers(0, 4, n)  # 0 no echo, 1 an exact repeat, 2 noisy, 3 moving
+    base = rng.uniform(0.03, 0.33, n)
+    windows = [[] for _ in range(n)]
+    for k in range(4 * w):
+        r = np.where(kind == 0, np.nan, base)
+        r = np.where(kind == 2, base + rng.normal(0.0, 0.01, n), r)
+        r = np.where(kind == 3, rng.uniform(0.03, 0.33, n), r)
+        r = np.where(rng.random(n) < 0.1, np.nan, r)  # a missed echo now and then
+        r = np.where(rng.random(n) < 0.1, -np.abs(r), r)
+        r[rng.random(n) < 0.02] = -0.0
+        idx = rng.permutation(n)[: n - 5]  # a few sensors miss a round
+        fast.apply(idx, r[idx], np.full(idx.size, float(k)))
+        for s in idx:
+            windows[s] = (windows[s] + [r[s]])[-w:]
+        fresh = make(union, lam, **agg)
+        for slot in range(w):  # each window's readings, oldest first
+            sel = np.array([s for s in range(n) if len(windows[s]) > slot], dtype=np.int64)
+            fresh.apply(sel, np.array([windows[s][slot] for s in sel]), np.full(sel.size, float(slot)))
+        np.testing.assert_array_equal(fast.sums(), fresh.sums())
+    assert fast.sums()[..., 1].max() > 0  # real occupied evidence was compared
+
+
+def test_a_sonar_that_goes_on_seeing_the_same_changes_nothing():
+    """A full window and a reading equal to the one it pushes out (no echo again; the same echo
+    again): the sums are unchanged, and no region is dirty, so nothing downstream looks."""
+    m = make(window_readings=3, window_s=1e9)
+    for k in range(3):
+        m.apply([4, 9], [np.nan, 0.2], [float(k), float(k)])
+    sums = m.sums().copy()
+    assert m.apply([4, 9], [np.nan, 0.2], [3.0, 3.0]) == DirtyRegion.none()
+    np.testing.assert_array_equal(m.sums(), sums)
+    assert m.apply([9], [0.25], [4.0]) == CONES.region_of([9])  # a changed echo: its cone
+    assert not np.array_equal(m.sums(), sums)
 
 
 @pytest.mark.parametrize("n", [12, 1024])  # 1024 = the largest window: no fixed-point overflow

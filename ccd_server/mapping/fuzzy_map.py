@@ -129,17 +129,18 @@ def _first_at_or_beyond(rho, lo, hi, x):
 
 
 @njit(cache=True)
-def _contribute_sum(s, r, sign, union, st, cone, par):
-    """dombi / algebraic sum: add (sign=+1) or subtract (sign=-1) phi of reading r of sensor s."""
+def _contribute_sum(s, r, sign, union, st, cone, par, start):
+    """dombi / algebraic sum: add (sign=+1) or subtract (sign=-1) phi of reading r of sensor s,
+    over the sensor's cone entries from ``start`` on (``offsets[s]``: the whole cone)."""
     t = st[0]
     offsets, points, rho, weight, front, max_range = cone[0], cone[1], cone[2], cone[3], cone[4], cone[5]
     k_e, k_o, dr, lam, scale = par[0], par[1], par[2], par[3], par[6]
     r, occ = _decode(r, max_range[s])
     stop = r + dr if occ else r
     near = r - dr
-    lo, hi = offsets[s], offsets[s + 1]
-    band = _first_at_or_beyond(rho, lo, hi, near)
-    for k in range(lo, band):  # in front of the echo band: E = k_e * weight, precomputed
+    hi = offsets[s + 1]
+    band = _first_at_or_beyond(rho, start, hi, near)
+    for k in range(start, band):  # in front of the echo band: E = k_e * weight, precomputed
         t[points[k], 0] += sign * front[k]  # (no rho read: the walk streams less memory)
     for k in range(band, hi):
         rh = rho[k]
@@ -222,7 +223,34 @@ def _contribute(s, r, sign, union, st, cone, par):
     if union == _MAX:
         _contribute_max(s, r, sign, st, cone, par)
     else:
-        _contribute_sum(s, r, sign, union, st, cone, par)
+        _contribute_sum(s, r, sign, union, st, cone, par, cone[0][s])
+
+
+@njit(cache=True)
+def _same_reading(a, b):
+    """Two stored ranges that contribute exactly the same (both no echo, or equal with one sign)."""
+    if math.isnan(a) or math.isnan(b):
+        return math.isnan(a) and math.isnan(b)
+    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
+
+
+@njit(cache=True)
+def _replace_sum(s, r_old, r_new, union, st, cone, par):
+    """dombi / algebraic sum: reading ``r_new`` of sensor s in place of ``r_old``, which left its
+    window. Returns whether any sum changed. Entries in front of both echo bands get the same
+    precomputed E from both readings, so the walks start where the nearer band starts; and a
+    reading equal to the one it replaces (a sonar that still sees nothing: most of them, every
+    round) changes nothing at all. Integer sums: the result is the same, bit for bit, as
+    subtracting the whole of one and adding the whole of the other."""
+    if _same_reading(r_old, r_new):
+        return False
+    offsets, rho, max_range, dr = cone[0], cone[2], cone[5], par[2]
+    a, _ = _decode(r_old, max_range[s])
+    b, _ = _decode(r_new, max_range[s])
+    start = _first_at_or_beyond(rho, offsets[s], offsets[s + 1], min(a, b) - dr)
+    _contribute_sum(s, r_old, -1, union, st, cone, par, start)
+    _contribute_sum(s, r_new, 1, union, st, cone, par, start)
+    return True
 
 
 @njit(cache=True)
@@ -235,12 +263,18 @@ def _touch(s, bbox, acc):
 
 
 @njit(cache=True)
-def _pop_oldest(s, union, st, cone, par):
+def _take_oldest(s, st):
+    """Sensor s's oldest reading out of its ring buffer (its contribution stays in the sums)."""
     ring_r, head, fill = st[1], st[3], st[4]
     r = ring_r[s, head[s]]
     head[s] = (head[s] + 1) % ring_r.shape[1]
     fill[s] -= 1
-    _contribute(s, r, -1, union, st, cone, par)
+    return r
+
+
+@njit(cache=True)
+def _pop_oldest(s, union, st, cone, par):
+    _contribute(s, _take_oldest(s, st), -1, union, st, cone, par)
 
 
 @njit(cache=True)
@@ -318,6 +352,8 @@ def _must_drop(ring_r, s, h, f, r, max_range, dr, jump, closer):
 @njit(cache=True, nogil=True)  # Zenoh's threads keep receiving meanwhile
 def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, closer, acc):
     """Apply readings in order; returns how many readings entered or left windows."""
+    if union != _MAX:
+        return _apply_kernel_sum(sensor_index, ranges, stamps, union, st, cone, par, closer, acc)
     ring_r, ring_t, head, fill = st[1], st[2], st[3], st[4]
     window_s, jump = par[4], par[5]
     w_len = ring_r.shape[1]
@@ -344,6 +380,54 @@ def _apply_kernel(sensor_index, ranges, stamps, union, st, cone, par, closer, ac
         _contribute(s, r, 1, union, st, cone, par)
         changes += 1
         _touch(s, cone[9], acc)
+    return changes
+
+
+@njit(cache=True, nogil=True)
+def _apply_kernel_sum(sensor_index, ranges, stamps, union, st, cone, par, closer, acc):
+    """``_apply_kernel`` for the sum unions, whose sums are integer additions in any order: the
+    last reading a new one pushes out of its window is not subtracted on its own but replaced
+    by the new one (``_replace_sum``): a sonar that goes on seeing nothing costs no cone walk,
+    and one whose echo moved walks only from the nearer echo band on. The dirty rectangle
+    covers the sensors whose readings changed a sum."""
+    ring_r, ring_t, head, fill = st[1], st[2], st[3], st[4]
+    window_s, jump = par[4], par[5]
+    w_len = ring_r.shape[1]
+    changes = 0
+    for i in range(sensor_index.shape[0]):
+        s = sensor_index[i]
+        r = ranges[i]
+        t = stamps[i]
+        lo = cone[0][s]
+        n_out = 0  # readings taken out of the window; the last one's contribution is still in the sums
+        r_out = 0.0
+        while fill[s] > 0 and ring_t[s, head[s]] < t - window_s:
+            if n_out > 0:
+                _contribute_sum(s, r_out, -1, union, st, cone, par, lo)
+            r_out = _take_oldest(s, st)
+            n_out += 1
+        if jump >= 0.0 and fill[s] > 0:
+            if _must_drop(ring_r, s, head[s], fill[s], r, cone[5][s], par[2], jump, closer):
+                while fill[s] > 0:
+                    if n_out > 0:
+                        _contribute_sum(s, r_out, -1, union, st, cone, par, lo)
+                    r_out = _take_oldest(s, st)
+                    n_out += 1
+        if fill[s] == w_len:
+            if n_out > 0:
+                _contribute_sum(s, r_out, -1, union, st, cone, par, lo)
+            r_out = _take_oldest(s, st)
+            n_out += 1
+        slot = (head[s] + fill[s]) % w_len
+        ring_r[s, slot] = r
+        ring_t[s, slot] = t
+        fill[s] += 1
+        changes += n_out + 1
+        if n_out == 0:
+            _contribute_sum(s, r, 1, union, st, cone, par, lo)
+            _touch(s, cone[9], acc)
+        elif _replace_sum(s, r_out, r, union, st, cone, par) or n_out > 1:
+            _touch(s, cone[9], acc)
     return changes
 
 
@@ -531,7 +615,9 @@ class FuzzyMap(_WindowedMapViews):
 
         Returns
         -------
-        DirtyRegion : bounding rectangle of the cones of the sensors whose windows changed.
+        DirtyRegion : bounding rectangle of the cones of the sensors whose readings changed the
+        sums (for the sum unions a reading equal to the one it pushed out of its window changes
+        nothing: a sonar that goes on seeing nothing is left out; for ``max``, every sensor read).
         """
         idx, rng, stp = _check_readings(len(self.sensors), sensor_index, ranges, stamps)
         rank = self._rank[idx]
