@@ -5,7 +5,9 @@ layout on 1 m cells (10,000 sensors), Dombi union and sliding windows on (the de
 ``AggregationConfig``: 20 readings, 1.5 s, drop on a 0.1 m jump). Readings come from the sonar
 simulator (exact first hit, 1 cm noise) on a world of random boxes. The windows are filled
 first; timed rounds are steady state, where every reading enters its window and pushes the
-oldest one out (two cone walks), plus whole-window drops where a range jumps.
+oldest one out (the new reading replaces the old one in the sums: no cone walk when the two are
+equal, as for a sonar that still sees nothing, else a walk from the nearer echo band on), plus
+whole-window drops where a range jumps.
 
 ``ReferenceFuzzyMap`` (the per-reading numpy version) gets the same readings of every
 ``REF_STRIDE``-th sensor; a ``FuzzyMap`` fed exactly that subset gives the like-for-like ratio,
@@ -266,16 +268,19 @@ def run(quick: bool) -> dict:
                 spread([s * 1e3 for s in p["round_s"]]), p["rss_mb"]] for p in raster_pts],
               [f"log-log slope of ns/reading against raster points: {raster_slope:+.3f} (0 = flat)"]),
         table("Cost growth with sensor count (2000^2 raster, synthetic readings)",
-              ["sensors", "reporting per round", "data touched per round MB", "ms per round (median)",
+              ["sensors", "reporting per round", "cone data per round MB", "ms per round (median)",
                "ns / reading (median)", "readings/s", "RSS MB"],
               [[p["sensors"], p["reporting"], p["touched_cone_mb"], median(p["round_s"]) * 1e3, p["ns_per_reading"],
                 p["reporting"] / median(p["round_s"]), p["rss_mb"]] for p in sensor_pts + [subset_pt]],
               [f"log-log slope of time per round against readings per round: {sensor_slope:.3f} (1 = linear)",
                "last row: the largest layout with only 1,600 sensors reporting -- the same map, cone table and "
-               "windows, but the data touched per round of the smallest layout",
-               f"data touched per round = cone entries of the reporting sensors x {CONE_ENTRY_BYTES} B (cone "
-               "arrays + the map's two int64 sums); a step in ns/reading where it outgrows the last-level "
-               "cache is the memory hierarchy, not the algorithm"]),
+               "windows, but the cone data per round of the smallest layout",
+               f"cone data per round = cone entries of the reporting sensors x {CONE_ENTRY_BYTES} B (cone "
+               "arrays + the map's two int64 sums): what two whole cone walks per reading touched; a reading "
+               "that replaces an equal one (80 % here: no echo again) walks none of it, and touches only its "
+               "sensor's window (ring buffers of 20 ranges and stamps) and counters, spread over the "
+               "sensors' arrays, so a step in ns/reading where these outgrow the last-level cache is the "
+               "memory hierarchy, not the algorithm"]),
     ]
     targets = [
         target("FuzzyMap readings/s, 2000^2, 10k sensors, one core", h["fast_rate"], ">=", 300_000, "readings/s"),
