@@ -389,7 +389,9 @@ def _apply_kernel_sum(sensor_index, ranges, stamps, union, st, cone, par, closer
     last reading a new one pushes out of its window is not subtracted on its own but replaced
     by the new one (``_replace_sum``): a sonar that goes on seeing nothing costs no cone walk,
     and one whose echo moved walks only from the nearer echo band on. The dirty rectangle
-    covers the sensors whose readings changed a sum."""
+    covers the sensors whose readings changed a sum. A loop of its own, not a branch in
+    ``_apply_kernel``'s: one loop for both unions (a union test at each reading leaving its
+    window) took 0.70-0.95 us per reading on a warehouse tile, against 0.45 for this one."""
     ring_r, ring_t, head, fill = st[1], st[2], st[3], st[4]
     window_s, jump = par[4], par[5]
     w_len = ring_r.shape[1]
