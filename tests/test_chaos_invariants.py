@@ -105,14 +105,45 @@ def test_a_keep_alive_that_reaches_the_watcher_just_after_the_pose_it_caused_is_
 
 def test_stale_watch_after_the_ccd_is_back_waits_for_the_watchers_link():
     """A robot that drives on right after the CCD is resumed may have heard a keep-alive the
-    watcher's link was not back for: not judged for relink_s (and braking time), then again."""
+    watcher's link was not back for: not judged until the watcher hears the CCD again, and for
+    relink_s (and braking time) after that, then again."""
     w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
     w.on_plan(0.0, True)
     _drive(w, 0.0, 3.0, 0.0)  # standing, its plan stale from 1.0 s
     w.ccd_back(3.0)
-    ok, x = _drive(w, 3.0, 3.0 + w.relink_s + 0.5 + w.grace_s - 0.01, 0.5)
+    w.link_seen(3.05)  # another robot's plan, heard 50 ms after the CCD came back
+    deadline = 3.05 + w.relink_s + 0.5 + w.grace_s
+    ok, x = _drive(w, 3.0, deadline - 0.06, 0.5)  # poses every 0.05 s, the last at 4.75
     assert ok == []
-    late, _ = _drive(w, 3.0 + w.relink_s + 0.5 + w.grace_s - 0.01, 4.9, 0.5, x)
+    late, _ = _drive(w, 4.75, 4.95, 0.5, x)
+    assert late and late[0].kind == "moving_without_plan"
+
+
+def test_stale_watch_is_blind_until_the_watcher_links_again():
+    """The watcher heard nothing for seconds after the CCD came back (its own link did not
+    return; CI, 2026-12-25): a robot driving on the CCD's plans is not judged until then, and
+    once the watcher renews its session it is judged again, so a CCD that truly says nothing
+    still has its moving robots caught."""
+    w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
+    w.on_plan(0.0, True)
+    _drive(w, 0.0, 3.0, 0.0)
+    w.ccd_back(3.0)
+    ok, x = _drive(w, 3.0, 6.0, 0.5)  # far past the old relink_s window
+    assert ok == []
+    w.link_seen(6.0)  # renewed, and still no plan for this robot
+    ok, x = _drive(w, 6.0, 6.0 + w.relink_s + 0.5 + w.grace_s - 0.01, 0.5, x)
+    assert ok == []
+    late, _ = _drive(w, 6.0 + w.relink_s + 0.5 + w.grace_s - 0.01, 8.0, 0.5, x)
+    assert late and late[0].kind == "moving_without_plan"
+
+
+def test_stale_watch_link_seen_without_a_ccd_back_changes_nothing():
+    w = inv.StaleWatch(stale_s=1.0, brake_s=0.5)
+    w.on_plan(0.0, True)
+    w.link_seen(1.0)
+    ok, x = _drive(w, 0.0, 1.7, 0.5)
+    assert ok == []
+    late, _ = _drive(w, 1.7, 2.1, 0.5, x)
     assert late and late[0].kind == "moving_without_plan"
 
 

@@ -37,7 +37,8 @@ def test_short_soak_runs_reports_and_keeps_the_invariants(tmp_path):
     assert proc.returncode == (0 if not rep["violations_by_kind"] else 1)
     evidence = json.dumps(
         {"violations": rep["violations"][:10], "fault_log": rep["fault_log"], "last_plan": rep["last_plan"],
-         "goals": rep["goals"],
-         "last_poses": rep["last_poses"]}, indent=1)
+         "goals": rep["goals"], "last_poses": rep["last_poses"],
+         "plan_feed_renewed_t": rep["plan_feed_renewed_t"],
+         "query_sessions_renewed_t": rep["query_sessions_renewed_t"]}, indent=1)
     # every invariant holds, robot_contact and no_arrival included (fleet coordination, issue 10)
     assert not rep["violations_by_kind"], evidence

@@ -9,8 +9,9 @@ robot arrives (its process exits 0) the next leg starts where it stands. Once th
 the seeded schedule (``chaos_faults``) kills (-9), pauses (SIGSTOP/SIGCONT) and restarts
 nodes, the CCD, tile workers and robots, and adds and removes obstacles (a ``WorldCommand``;
 after every node restart the whole world is sent again, since a node keeps its world only in
-memory). One plain Zenoh session samples poses and plans as they come, ``ccd/status`` every
-``--status-s`` and ``ccd/map`` every ``--map-s``, and /proc for the children's fds and RSS.
+memory). Plain Zenoh sessions sample poses and plans as they come (plans on one of their own,
+``PlanFeed``), ``ccd/status`` every ``--status-s`` and ``ccd/map`` every ``--map-s``
+(``CcdQuerier``), and /proc for the children's fds and RSS.
 Every decision about a sample is made by the pure ``chaos_invariants``; this module only
 starts, signals, samples and prints.
 
@@ -110,6 +111,7 @@ class CcdQuerier:
         self._bus: Bus | None = Bus.open(cfg.network, connect=[endpoint])
         self._empty = 0
         self.renewed = 0
+        self.renewed_at: list[float] = []  # when (for the report: renewals are churn for every peer)
 
     def get(self, key: str, timeout_s: float) -> list[tuple[str, bytes]]:
         with self._lock:
@@ -125,6 +127,7 @@ class CcdQuerier:
                 self._bus = Bus.open(self._cfg.network, connect=[self._ep])
                 self._empty = 0
                 self.renewed += 1
+                self.renewed_at.append(time.time())
             return replies
 
     def close(self) -> None:
@@ -132,6 +135,36 @@ class CcdQuerier:
             if self._bus is not None:
                 self._bus.close()
                 self._bus = None
+
+
+class PlanFeed:
+    """The harness's subscription to every robot's plans, on a Zenoh session of its own that
+    ``renew`` replaces. After a CCD pause longer than the lease, each peer re-links to the CCD;
+    once (CI, 2026-12-25) the harness's link to it never delivered a plan again while the
+    robots' links did, so every robot drove and arrived on plans the harness never heard. The
+    soak renews this session when a resumed or restarted CCD has not been heard within
+    ``--relink-timeout-s``, and judges motion only once it hears the CCD again or has renewed
+    (``StaleWatch.link_seen``). Poses and world events stay on the main session."""
+
+    def __init__(self, cfg: ScenarioConfig, endpoint: str, key: str, callback) -> None:
+        self._cfg, self._ep, self._key, self._callback = cfg, endpoint, key, callback
+        self._bus = self._open()
+        self.renewed = 0
+        self.renewed_at: list[float] = []
+
+    def _open(self) -> Bus:
+        bus = Bus.open(self._cfg.network, connect=[self._ep])
+        bus.subscribe(self._key, self._callback)
+        return bus
+
+    def renew(self) -> None:
+        self._bus.close()
+        self._bus = self._open()
+        self.renewed += 1
+        self.renewed_at.append(time.time())
+
+    def close(self) -> None:
+        self._bus.close()
 
 
 class Soak:
@@ -188,6 +221,8 @@ class Soak:
         self.pending: list[dict[str, Any]] = []  # faults whose recovery is not yet seen
         self.stop = threading.Event()
         self.resend_at: list[float] = []
+        self.feed: PlanFeed | None = None
+        self.ccd_back_at: float | None = None  # the CCD came back then, and no plan has been heard since
         res = cfg.area.resolution_m
         self.masks = inv.cone_masks(self.grid.x_m, self.grid.y_m, self.sensors.x_m, self.sensors.y_m,
                                     self.sensors.heading_rad, self.sensors.aperture_rad,
@@ -357,6 +392,8 @@ class Soak:
         with self.lock:
             batch, self.events = self.events, []
         for t, kind, rid, msg in inv.in_judging_order(batch):
+            if kind == "path" and self.ccd_back_at is not None and t >= self.ccd_back_at:
+                self._link_seen(t)  # any robot's plan: the watcher's link to the CCD is back
             if rid not in self.stale:
                 continue
             if kind == "path":
@@ -523,14 +560,30 @@ class Soak:
                 self.start_ccd()
             else:
                 os.kill(rec["pid"], signal.SIGCONT)
+            self.ccd_back_at = time.time()
             for watch in self.stale.values():  # its links come back in any order (StaleWatch.ccd_back)
-                watch.ccd_back(time.time())
+                watch.ccd_back(self.ccd_back_at)
         elif kind == FaultKind.KILL_ROBOT:
             rid = rec["target"]
             self.killed_robot.discard(rid)
             start = self.poses[rid]
             self.start_leg(rid, start, self.goal[rid])
         rec["t_end"] = now
+
+    def _link_seen(self, t: float) -> None:
+        self.ccd_back_at = None
+        for watch in self.stale.values():
+            watch.link_seen(t)
+
+    def check_plan_feed(self, now: float) -> None:
+        """A CCD back for ``--relink-timeout-s`` and not one plan heard from it: renew the plan
+        feed's session (``PlanFeed``). A CCD that truly says nothing is then judged as usual."""
+        if self.ccd_back_at is None or now - self.ccd_back_at <= self.args.relink_timeout_s:
+            return
+        assert self.feed is not None
+        self.feed.renew()
+        _say(f"no plan heard {now - self.ccd_back_at:.1f} s after the CCD came back: plan feed session renewed")
+        self._link_seen(time.time())
 
     def check_recovery(self, now: float) -> None:
         st = self.status
@@ -570,18 +623,22 @@ class Soak:
             self.start_node(i)
         with Bus.open(cfg.network, connect=[self.ep]) as bus:
             bus.subscribe(self.keys.robot_pose_all, self._on_pose)
-            bus.subscribe(self.keys.robot_path_all, self._on_path)
             bus.subscribe(self.keys.world_events_all, self._on_world)
-            self.querier = CcdQuerier(cfg, self.ep, lambda: self._pid("ccd") is not None)
-            poller = threading.Thread(target=self.poll_ccd, args=(self.querier,), name="chaos-poll", daemon=True)
-            poller.start()
+            self.feed = PlanFeed(cfg, self.ep, self.keys.robot_path_all, self._on_path)
             try:
-                return self._drive(bus, faults)
+                self.querier = CcdQuerier(cfg, self.ep, lambda: self._pid("ccd") is not None)
+                poller = threading.Thread(target=self.poll_ccd, args=(self.querier,), name="chaos-poll",
+                                          daemon=True)
+                poller.start()
+                try:
+                    return self._drive(bus, faults)
+                finally:
+                    self.stop.set()
+                    poller.join(timeout=5.0)
+                    self.querier.close()
+                    poller.join(timeout=cfg.ccd.query_reply_timeout_s + 2)
             finally:
-                self.stop.set()
-                poller.join(timeout=5.0)
-                self.querier.close()
-                poller.join(timeout=cfg.ccd.query_reply_timeout_s + 2)
+                self.feed.close()
 
     def _drive(self, bus: Bus, faults: list[Fault]) -> dict:
         args = self.args
@@ -630,6 +687,7 @@ class Soak:
             if self.resend_at and now >= self.resend_at[0]:
                 self.resend_at.pop(0)
                 self.send_world(bus)
+            self.check_plan_feed(now)
             self.check_recovery(now)
             if now >= next_proc:
                 self.sample_procs(now)
@@ -707,6 +765,9 @@ class Soak:
             "status_latency": inv.percentiles(self.status_lat), "status_failures": self.status_fail,
             "samples": dict(self.n_samples), "final_status": final,
             "query_sessions_renewed": self.querier.renewed,
+            "query_sessions_renewed_t": [round(t - t0, 2) for t in self.querier.renewed_at],
+            "plan_feed_renewed": self.feed.renewed if self.feed is not None else 0,
+            "plan_feed_renewed_t": [round(t - t0, 2) for t in self.feed.renewed_at] if self.feed is not None else [],
             "fault_log": [{k: (round(v - t0, 2) if k == "t_end" else v) for k, v in f.items() if k != "legs"}
                           for f in self.fault_log],
             "exit_codes": codes,
@@ -728,7 +789,8 @@ def print_table(rep: dict) -> None:
     sl = rep["status_latency"]
     print(f"ccd/status: p50 {sl['p50']} s, p95 {sl['p95']} s, max {sl['max']} s, "
           f"{rep['status_failures']} unanswered while the CCD ran; samples {rep['samples']}; "
-          f"query session renewed {rep['query_sessions_renewed']} times (see CcdQuerier)")
+          f"query session renewed {rep['query_sessions_renewed']} times (see CcdQuerier), plan feed "
+          f"{rep['plan_feed_renewed']} times (see PlanFeed)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -750,6 +812,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--warmup-timeout-s", type=float, default=120.0, help="the map may take this long to warm up")
     ap.add_argument("--status-s", type=float, default=0.5, help="ccd/status query period")
     ap.add_argument("--map-s", type=float, default=1.0, help="ccd/map query period")
+    ap.add_argument("--relink-timeout-s", type=float, default=3.0,
+                    help="a CCD back this long without a plan heard from it: renew the plan feed's session "
+                         "(a restarted CCD's first plan came 1.3-1.9 s after its start)")
     ap.add_argument("--kill-grace-s", type=float, default=0.5,
                     help="a killed node's area may stay safe this long (its token goes at once)")
     ap.add_argument("--pause-grace-s", type=float, default=0.5,

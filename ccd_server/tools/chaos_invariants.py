@@ -106,7 +106,7 @@ class StaleWatch:
     max_gap_s: float = 0.3  # poses further apart than this give no speed
     gaps_s: list[float] = field(default_factory=list)  # those gaps (the robot loop's stalls)
     resumed_at: float = -math.inf  # the first pose after the last stall
-    relink_s: float = 1.0  # after the CCD is back, how long the watcher may not hear it yet (ccd_back)
+    relink_s: float = 1.0  # after the watcher hears the CCD again, how long until it has heard every plan (link_seen)
     relink_until: float = -math.inf
     valid_until: float = -math.inf  # after this the robot should be braking
     _last_pose: tuple[float, float, float] | None = None
@@ -119,8 +119,18 @@ class StaleWatch:
         """The CCD was resumed or restarted at ``t``. Its links come back in any order: a robot
         heard the resumed CCD's fresh keep-alive 15 ms after SIGCONT and drove on, while the
         watcher's own link was not back and never got it (the soak's ``moving_without_plan`` at
-        the end of each pause). Moving is judged again ``relink_s`` later, braking time after it."""
-        self.relink_until = max(self.relink_until, t + self.relink_s)
+        the end of each pause); once, the watcher's link did not come back at all, and it heard
+        no plan for the 24 s left of the run while all three robots drove and arrived. So
+        moving is not judged until the watcher has a link to the CCD again (``link_seen``)."""
+        self.relink_until = math.inf
+
+    def link_seen(self, t: float) -> None:
+        """The watcher heard the CCD again at ``t`` (a plan for any robot), or gave up waiting
+        and renewed its own session then. Moving is judged again ``relink_s`` later (the CCD
+        refreshes every plan every ``stale_s / 3``, so by then this robot's has come), braking
+        time after it. Without a ``ccd_back`` before it, this changes nothing."""
+        if self.relink_until == math.inf:
+            self.relink_until = t + self.relink_s
 
     def on_leg_start(self, t: float) -> None:
         """A new robot process: it is stopped until its first plan."""
