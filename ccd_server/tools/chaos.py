@@ -10,7 +10,7 @@ the seeded schedule (``chaos_faults``) kills (-9), pauses (SIGSTOP/SIGCONT) and 
 nodes, the CCD, tile workers and robots, and adds and removes obstacles (a ``WorldCommand``;
 after every node restart the whole world is sent again, since a node keeps its world only in
 memory). Plain Zenoh sessions sample poses and plans as they come (plans on one of their own,
-``PlanFeed``), ``ccd/status`` every ``--status-s`` and ``ccd/map`` every ``--map-s``
+``Soak.check_plan_feed``), ``ccd/status`` every ``--status-s`` and ``ccd/map`` every ``--map-s``
 (``CcdQuerier``), and /proc for the children's fds and RSS.
 Every decision about a sample is made by the pure ``chaos_invariants``; this module only
 starts, signals, samples and prints.
@@ -36,6 +36,7 @@ import sys
 import threading
 import time
 from collections import defaultdict
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -98,73 +99,71 @@ def _children_of(pids: set[int]) -> dict[int, int]:
     return out
 
 
+class RenewableSession:
+    """A Zenoh session of the harness's own, linked to the CCD's endpoint, that ``renew``
+    replaces with a fresh one (its subscriptions declared again). The CCD's pauses and restarts
+    can leave an old session's link to it dead while every other peer's works (``CcdQuerier``,
+    ``Soak.check_plan_feed``). ``renewed_at``: when, for the report; a new session is churn for
+    every peer, which links to it over gossip. Not thread-safe: its owner serialises."""
+
+    def __init__(self, cfg: ScenarioConfig, endpoint: str,
+                 subscriptions: Sequence[tuple[str, Callable[[str, bytes], None]]] = ()) -> None:
+        self._cfg, self._ep, self._subscriptions = cfg, endpoint, list(subscriptions)
+        self.bus = self._open()
+        self.renewed_at: list[float] = []
+
+    def _open(self) -> Bus:
+        bus = Bus.open(self._cfg.network, connect=[self._ep])
+        for key, callback in self._subscriptions:
+            bus.subscribe(key, callback)
+        return bus
+
+    @property
+    def renewed(self) -> int:
+        return len(self.renewed_at)
+
+    def renew(self) -> None:
+        self.bus.close()
+        self.bus = self._open()
+        self.renewed_at.append(time.time())
+
+    def close(self) -> None:
+        self.bus.close()  # idempotent
+
+
 class CcdQuerier:
-    """The harness's queries to the CCD, on a Zenoh session of their own that is renewed after
-    ``renew_after`` empty answers in a row while the CCD process runs. A Zenoh 1.10 session that
-    saw a queryable go and come back (the CCD killed and restarted) can keep getting no replies
-    while its subscriptions work (eclipse-zenoh/zenoh#2767); a new session asks afresh. Robots
-    never query the CCD, so this is the harness's problem only. Thread-safe (one lock)."""
+    """The harness's queries to the CCD, on a session of their own (``RenewableSession``) that
+    is renewed after ``renew_after`` empty answers in a row while the CCD process runs. A Zenoh
+    1.10 session that saw a queryable go and come back (the CCD killed and restarted) can keep
+    getting no replies while its subscriptions work (eclipse-zenoh/zenoh#2767); a new session
+    asks afresh. Robots never query the CCD, so this is the harness's problem only. Thread-safe
+    (one lock)."""
 
     def __init__(self, cfg: ScenarioConfig, endpoint: str, ccd_running, renew_after: int = 3) -> None:
-        self._cfg, self._ep, self._running, self.renew_after = cfg, endpoint, ccd_running, renew_after
+        self._running, self.renew_after = ccd_running, renew_after
         self._lock = threading.Lock()
-        self._bus: Bus | None = Bus.open(cfg.network, connect=[endpoint])
+        self.session = RenewableSession(cfg, endpoint)
+        self._closed = False
         self._empty = 0
-        self.renewed = 0
-        self.renewed_at: list[float] = []  # when (for the report: renewals are churn for every peer)
 
     def get(self, key: str, timeout_s: float) -> list[tuple[str, bytes]]:
         with self._lock:
-            if self._bus is None:
+            if self._closed:
                 return []
-            replies = self._bus.get(key, timeout_s)
+            replies = self.session.bus.get(key, timeout_s)
             if replies or not self._running():
                 self._empty = 0
                 return replies
             self._empty += 1
             if self._empty >= self.renew_after:
-                self._bus.close()
-                self._bus = Bus.open(self._cfg.network, connect=[self._ep])
+                self.session.renew()
                 self._empty = 0
-                self.renewed += 1
-                self.renewed_at.append(time.time())
             return replies
 
     def close(self) -> None:
         with self._lock:
-            if self._bus is not None:
-                self._bus.close()
-                self._bus = None
-
-
-class PlanFeed:
-    """The harness's subscription to every robot's plans, on a Zenoh session of its own that
-    ``renew`` replaces. After a CCD pause longer than the lease, each peer re-links to the CCD;
-    once (CI, 2026-12-25) the harness's link to it never delivered a plan again while the
-    robots' links did, so every robot drove and arrived on plans the harness never heard. The
-    soak renews this session when a resumed or restarted CCD has not been heard within
-    ``--relink-timeout-s``, and judges motion only once it hears the CCD again or has renewed
-    (``StaleWatch.link_seen``). Poses and world events stay on the main session."""
-
-    def __init__(self, cfg: ScenarioConfig, endpoint: str, key: str, callback) -> None:
-        self._cfg, self._ep, self._key, self._callback = cfg, endpoint, key, callback
-        self._bus = self._open()
-        self.renewed = 0
-        self.renewed_at: list[float] = []
-
-    def _open(self) -> Bus:
-        bus = Bus.open(self._cfg.network, connect=[self._ep])
-        bus.subscribe(self._key, self._callback)
-        return bus
-
-    def renew(self) -> None:
-        self._bus.close()
-        self._bus = self._open()
-        self.renewed += 1
-        self.renewed_at.append(time.time())
-
-    def close(self) -> None:
-        self._bus.close()
+            self._closed = True
+            self.session.close()
 
 
 class Soak:
@@ -221,7 +220,9 @@ class Soak:
         self.pending: list[dict[str, Any]] = []  # faults whose recovery is not yet seen
         self.stop = threading.Event()
         self.resend_at: list[float] = []
-        self.feed: PlanFeed | None = None
+        # every robot's plans, on a session of their own (check_plan_feed); poses and world
+        # events stay on the main session
+        self.feed: RenewableSession | None = None
         self.ccd_back_at: float | None = None  # the CCD came back then, and no plan has been heard since
         res = cfg.area.resolution_m
         self.masks = inv.cone_masks(self.grid.x_m, self.grid.y_m, self.sensors.x_m, self.sensors.y_m,
@@ -577,7 +578,11 @@ class Soak:
 
     def check_plan_feed(self, now: float) -> None:
         """A CCD back for ``--relink-timeout-s`` and not one plan heard from it: renew the plan
-        feed's session (``PlanFeed``). A CCD that truly says nothing is then judged as usual."""
+        feed's session. After a CCD pause longer than the lease every peer re-links to the CCD;
+        once (CI, 2026-12-25) the harness's link never delivered a plan again while the robots'
+        links did, and every robot drove and arrived on plans the harness never heard. Motion is
+        judged only once the harness hears the CCD again or has renewed (``StaleWatch.link_seen``),
+        so a CCD that truly says nothing is then judged as usual."""
         if self.ccd_back_at is None or now - self.ccd_back_at <= self.args.relink_timeout_s:
             return
         assert self.feed is not None
@@ -624,7 +629,7 @@ class Soak:
         with Bus.open(cfg.network, connect=[self.ep]) as bus:
             bus.subscribe(self.keys.robot_pose_all, self._on_pose)
             bus.subscribe(self.keys.world_events_all, self._on_world)
-            self.feed = PlanFeed(cfg, self.ep, self.keys.robot_path_all, self._on_path)
+            self.feed = RenewableSession(cfg, self.ep, [(self.keys.robot_path_all, self._on_path)])
             try:
                 self.querier = CcdQuerier(cfg, self.ep, lambda: self._pid("ccd") is not None)
                 poller = threading.Thread(target=self.poll_ccd, args=(self.querier,), name="chaos-poll",
@@ -764,8 +769,8 @@ class Soak:
                                   for r, w in self.stale.items()},
             "status_latency": inv.percentiles(self.status_lat), "status_failures": self.status_fail,
             "samples": dict(self.n_samples), "final_status": final,
-            "query_sessions_renewed": self.querier.renewed,
-            "query_sessions_renewed_t": [round(t - t0, 2) for t in self.querier.renewed_at],
+            "query_sessions_renewed": self.querier.session.renewed,
+            "query_sessions_renewed_t": [round(t - t0, 2) for t in self.querier.session.renewed_at],
             "plan_feed_renewed": self.feed.renewed if self.feed is not None else 0,
             "plan_feed_renewed_t": [round(t - t0, 2) for t in self.feed.renewed_at] if self.feed is not None else [],
             "fault_log": [{k: (round(v - t0, 2) if k == "t_end" else v) for k, v in f.items() if k != "legs"}
@@ -790,7 +795,7 @@ def print_table(rep: dict) -> None:
     print(f"ccd/status: p50 {sl['p50']} s, p95 {sl['p95']} s, max {sl['max']} s, "
           f"{rep['status_failures']} unanswered while the CCD ran; samples {rep['samples']}; "
           f"query session renewed {rep['query_sessions_renewed']} times (see CcdQuerier), plan feed "
-          f"{rep['plan_feed_renewed']} times (see PlanFeed)")
+          f"{rep['plan_feed_renewed']} times (see Soak.check_plan_feed)")
 
 
 def build_parser() -> argparse.ArgumentParser:
