@@ -49,6 +49,7 @@ import numpy as np
 
 from common import (Processes, ROOT, free_endpoint, median, percentile, say, spread, table, target, wait_until,
                     wait_warm)
+from sensor_nodes.routing import nodes_seeing_box
 from wsn_common.polylines import path_clearance, point_ahead
 
 NAME = "bench_e2e"
@@ -177,22 +178,6 @@ class Observer:
         self.bus.close()
 
 
-def _seeing_nodes(cfg, lo: np.ndarray, hi: np.ndarray) -> list[str]:
-    """Node ids hosting at least one sensor whose cone sees the box."""
-    from wsn_common.config import WorldConfig
-    from wsn_common.geometry import Grid, scenario_sensors
-    from wsn_common.cone_geometry import first_hit_distance
-    from sensor_nodes.node import node_id_for, node_share
-    from wsn_common.world import World
-
-    grid = Grid.from_config(cfg.area)
-    sensors = scenario_sensors(cfg)
-    w = World(WorldConfig(), grid)
-    w.add("box", {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
-    sees = np.isfinite(first_hit_distance(sensors, w.geometry()))
-    return [node_id_for(i) for i in range(N_NODES) if sees[node_share(len(sensors), N_NODES, i)].any()]
-
-
 def evidence_rounds(cfg, boxes: list[tuple[list, list]], max_rounds: int, aggregation=None) -> list[int | None]:
     """Offline replay: node rounds after a box appears until every map point inside it is unsafe.
 
@@ -285,7 +270,7 @@ def _record(obs: Observer, cfg, oid: str, lo: np.ndarray, hi: np.ndarray, t_cmd:
     evs = obs.events_of(oid, "added")
     if not evs:
         return None
-    seeing = _seeing_nodes(cfg, lo, hi)
+    seeing = nodes_seeing_box(cfg, lo, hi, N_NODES)
     by_node = {e["node_id"]: e["stamp"] for e in evs}
     stamps = [(by_node[n], n) for n in seeing if n in by_node] or [(v, k) for k, v in by_node.items()]
     t_ev, ev_node = min(stamps)

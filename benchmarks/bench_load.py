@@ -32,8 +32,9 @@ import time
 import numpy as np
 
 from bench_e2e import (BOX_M, AHEAD_M, EDGE_M, GOALS, ARRIVE_M, START_XY, TAIL_M, ROBOT, Observer, _attach_latency,
-                       _avoiding_plan, _seeing_nodes)
+                       _avoiding_plan)
 from common import Processes, ROOT, free_endpoint, percentile, say, table, target, wait_until, wait_warm
+from sensor_nodes.routing import nodes_seeing_box
 from wsn_common.polylines import point_ahead
 
 NAME = "bench_load"
@@ -130,7 +131,7 @@ def reroutes(cfg, obs: Observer, n_events: int, budget_s: float, tag: str) -> tu
         found = _avoiding_plan(obs, t_cmd, lo, hi, clear_m, EVENT_TIMEOUT_S)
         evs = obs.events_of(oid, "added")
         obs.command("remove", oid)
-        seeing = _seeing_nodes(cfg, lo, hi)
+        seeing = nodes_seeing_box(cfg, lo, hi, N_NODES)
         if found is None or not evs:
             timeouts += 1
             say(NAME, f"{tag} {oid}: no avoiding plan within {EVENT_TIMEOUT_S:g} s")

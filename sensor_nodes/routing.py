@@ -51,6 +51,23 @@ def node_id_for(index: int) -> str:
     return f"node{index}"
 
 
+def nodes_seeing_box(cfg, lo_m, hi_m, n_nodes: int) -> list[str]:
+    """Ids of the nodes (of ``n_nodes``, default ids) hosting a sensor of scenario ``cfg`` whose
+    cone sees the box ``lo_m``..``hi_m`` (its first hit is finite, on an otherwise empty floor):
+    the nodes whose readings will show the box. A harness timing a box from its first report
+    asks this (``bench_e2e``, ``warehouse_run``)."""
+    from wsn_common.cone_geometry import first_hit_distance  # numba: only who asks pays for it
+    from wsn_common.config import WorldConfig
+    from wsn_common.geometry import Grid, scenario_sensors
+    from wsn_common.world import World
+
+    sensors = scenario_sensors(cfg)
+    world = World(WorldConfig(), Grid.from_config(cfg.area))
+    world.add("box", {"type": "rect", "min": [float(v) for v in lo_m], "max": [float(v) for v in hi_m]})
+    sees = np.isfinite(first_hit_distance(sensors, world.geometry()))
+    return [node_id_for(i) for i in range(n_nodes) if sees[node_share(len(sensors), n_nodes, i)].any()]
+
+
 class RouteStatus(StrEnum):
     """How the node routes its readings, and why."""
 

@@ -206,3 +206,25 @@ def test_an_empty_round_makes_no_batch_and_batch_size_must_be_positive():
     assert list(batches(routing, *round_of(empty), empty, 8)) == []
     with pytest.raises(ConfigError, match="batch_size"):
         list(batches(routing, *round_of(empty), empty, 0))
+
+
+def test_the_nodes_seeing_a_box_host_a_sensor_within_reach_of_it():
+    from pathlib import Path
+
+    from sensor_nodes.routing import nodes_seeing_box
+    from wsn_common.config import load_config
+    from wsn_common.geometry import scenario_sensors
+
+    cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "paper_static.toml")
+    lo, hi = np.array([1.0, 1.0]), np.array([1.2, 1.2])
+    some = nodes_seeing_box(cfg, lo, hi, 16)
+    assert 0 < len(some) < 16  # a small box: a few nodes' sensors see it, not all
+    sensors = scenario_sensors(cfg)
+    reach = cfg.sensor_model.max_range_m + cfg.sensor_model.delta_r_m
+    gap = np.hypot(np.maximum(0, np.maximum(lo[0] - sensors.x_m, sensors.x_m - hi[0])),
+                   np.maximum(0, np.maximum(lo[1] - sensors.y_m, sensors.y_m - hi[1])))
+    for node in some:
+        share = node_share(len(sensors), 16, int(node.removeprefix("node")))
+        assert (gap[share] <= reach).any(), node
+    assert nodes_seeing_box(cfg, lo, hi, 1) == ["node0"]
+    assert nodes_seeing_box(cfg, [20.0, 20.0], [20.2, 20.2], 4) == []  # off the floor: no cone reaches it

@@ -136,12 +136,12 @@ def test_a_box_goes_where_the_robot_was_headed_before_anything_slow_runs(cfg, mo
         def events_of(self, oid, kind):
             return [{"node_id": "node0", "stamp": self.t_add + 0.005}]
 
-    def slow_seeing(cfg, lo, hi):
+    def slow_seeing(cfg, lo, hi, n_nodes):
         order.append("seeing")
         time.sleep(0.3)
         return ["node0"]
 
-    monkeypatch.setattr(wr, "seeing_nodes", slow_seeing)
+    monkeypatch.setattr(wr, "nodes_seeing_box", slow_seeing)
     monkeypatch.setattr(wr, "RECOVER_S", 0.0)
     records, timeouts = wr.reroutes(cfg, FakeObserver(), time.time() + 0.05, np.random.default_rng(0), lambda: None)
     assert order[:3] == ["add", "remove", "seeing"] and timeouts == 0

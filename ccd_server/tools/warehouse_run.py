@@ -48,6 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from ccd_server.tools.warehouse_trips import DEPOT_XY, DOCK_XY
+from sensor_nodes.routing import nodes_seeing_box
 from wsn_common.polylines import path_clearance, point_ahead
 from wsn_common.config import CircleShape, ScenarioConfig, load_config
 from wsn_common.errors import ConfigError
@@ -283,20 +284,6 @@ class Observer:
         self.bus.close()
 
 
-def seeing_nodes(cfg: ScenarioConfig, lo: np.ndarray, hi: np.ndarray) -> list[str]:
-    """Node ids hosting a sensor whose cone sees the box (its first hit is finite)."""
-    from wsn_common.config import WorldConfig
-    from wsn_common.cone_geometry import first_hit_distance
-    from wsn_common.world import World
-    from sensor_nodes.routing import node_id_for, node_share
-
-    sensors = scenario_sensors(cfg)
-    w = World(WorldConfig(), Grid.from_config(cfg.area))
-    w.add("box", {"type": "rect", "min": lo.tolist(), "max": hi.tolist()})
-    sees = np.isfinite(first_hit_distance(sensors, w.geometry()))
-    return [node_id_for(i) for i in range(N_NODES) if sees[node_share(len(sensors), N_NODES, i)].any()]
-
-
 # ---- reroutes ---------------------------------------------------------------------------------------------
 def reroutes(cfg: ScenarioConfig, obs: Observer, until: float, rng: np.random.Generator,
              check: "callable") -> tuple[list[dict], int]:
@@ -345,7 +332,7 @@ def reroutes(cfg: ScenarioConfig, obs: Observer, until: float, rng: np.random.Ge
             time.sleep(0.005)
         evs = obs.events_of(oid, "added")
         obs.command("remove", oid)
-        seeing = seeing_nodes(cfg, lo, hi)
+        seeing = nodes_seeing_box(cfg, lo, hi, N_NODES)
         if found is None or not evs:
             timeouts += 1
             say(f"{oid} on {rid}'s plan: no avoiding plan within {EVENT_TIMEOUT_S:g} s")
